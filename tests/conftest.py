@@ -17,3 +17,18 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "cuda" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory):
+    """Build (once per session) and return the folder of a tiny random-init checkpoint of an architecture."""
+    from modeling_sinkmoe.tiny import build_tiny_checkpoint
+
+    built = {}
+
+    def get(arch: str = "sinkmoe"):
+        if arch not in built:
+            built[arch] = build_tiny_checkpoint(tmp_path_factory.mktemp(f"tiny_{arch}"), arch)
+        return built[arch]
+
+    return get

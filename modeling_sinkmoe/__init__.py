@@ -1,0 +1,15 @@
+"""SinkMoe: a small gpt-oss-like MoE causal-LM family, and the `sink_flex` attention backend.
+
+Importing this package registers the `sinkmoe` model type with the Auto classes.
+"""
+
+from transformers import AutoConfig, AutoModel, AutoModelForCausalLM
+
+from .configuration_sinkmoe import SinkMoeConfig
+from .modeling_sinkmoe import SinkMoeForCausalLM, SinkMoeModel, SinkMoePreTrainedModel
+
+AutoConfig.register("sinkmoe", SinkMoeConfig, exist_ok=True)
+AutoModel.register(SinkMoeConfig, SinkMoeModel, exist_ok=True)
+AutoModelForCausalLM.register(SinkMoeConfig, SinkMoeForCausalLM, exist_ok=True)
+
+__all__ = ["SinkMoeConfig", "SinkMoeForCausalLM", "SinkMoeModel", "SinkMoePreTrainedModel"]

@@ -1,0 +1,126 @@
+"""Tiny random-init checkpoints built offline: SinkMoe by default, and GptOss / Qwen3 / Llama for "swap in another
+checkpoint" tests. Nothing here downloads anything.
+
+The tokenizer is a byte-level BPE trained on text that installed packages ship (tau2's domain policies and tool
+sources), with TRL's Qwen2.5 chat template, so TRL recognizes it for tool-call parsing. The same call writes the same
+files byte for byte. Usage: `python -m modeling_sinkmoe.tiny OUT_DIR [--arch sinkmoe|gpt_oss|qwen3|llama]`.
+"""
+
+import argparse
+import importlib.resources
+from pathlib import Path
+
+import torch
+from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
+from transformers import (
+    AutoModelForCausalLM,
+    GenerationConfig,
+    GptOssConfig,
+    LlamaConfig,
+    PreTrainedTokenizerFast,
+    Qwen3Config,
+)
+
+from .configuration_sinkmoe import SinkMoeConfig
+
+SPECIAL_TOKENS = ["<|endoftext|>", "<|im_start|>", "<|im_end|>"]
+# Qwen2.5 keeps the tool tags as added (non-special) tokens so they survive `skip_special_tokens` decoding.
+TOOL_TOKENS = ["<tool_call>", "</tool_call>", "<tool_response>", "</tool_response>"]
+VOCAB_SIZE = 1024
+SEED = 0
+
+
+def _corpus() -> list[str]:
+    """Text the tokenizer learns from: what installed packages ship, read in a fixed order."""
+    tau2 = importlib.resources.files("tau2")
+    files = [
+        tau2 / "data/tau2/domains/retail/policy.md",
+        tau2 / "data/tau2/domains/airline/policy.md",
+        tau2 / "domains/retail/tools.py",
+        tau2 / "domains/airline/tools.py",
+    ]
+    return [f.read_text(encoding="utf-8") for f in files] + [chat_template()]
+
+
+def chat_template() -> str:
+    """TRL's Qwen2.5 template, verbatim: `trl.chat_template_utils.add_response_schema` matches it by equality."""
+    return (importlib.resources.files("trl") / "chat_templates/qwen2_5.jinja").read_text(encoding="utf-8")
+
+
+def build_tokenizer(vocab_size: int = VOCAB_SIZE) -> PreTrainedTokenizerFast:
+    tok = Tokenizer(models.BPE())
+    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    tok.decoder = decoders.ByteLevel()
+    tok.post_processor = processors.ByteLevel(trim_offsets=False)
+    trainer = trainers.BpeTrainer(
+        vocab_size=vocab_size - len(TOOL_TOKENS),
+        special_tokens=SPECIAL_TOKENS,
+        initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
+        show_progress=False,
+    )
+    tok.train_from_iterator(_corpus(), trainer=trainer)
+    fast = PreTrainedTokenizerFast(
+        tokenizer_object=tok,
+        eos_token="<|im_end|>",
+        pad_token="<|endoftext|>",
+        additional_special_tokens=["<|im_start|>"],
+        model_max_length=32768,
+        padding_side="left",
+    )
+    fast.add_tokens(TOOL_TOKENS)
+    fast.chat_template = chat_template()
+    return fast
+
+
+def tiny_config(arch: str, tokenizer: PreTrainedTokenizerFast, **overrides):
+    """A few-hundred-thousand-parameter config of `arch` sized to `tokenizer`; `overrides` replace any field."""
+    ids = {
+        "vocab_size": len(tokenizer),
+        "pad_token_id": tokenizer.pad_token_id,
+        "eos_token_id": tokenizer.eos_token_id,
+        "bos_token_id": None,
+    }
+    shape = {"hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2, "num_attention_heads": 4,
+             "num_key_value_heads": 2, "head_dim": 16, "max_position_embeddings": 32768}
+    moe = {"num_local_experts": 4, "num_experts_per_tok": 2, "sliding_window": 64,
+           "layer_types": ["sliding_attention", "full_attention"]}
+    if arch == "sinkmoe":
+        return SinkMoeConfig(**{**ids, **shape, **moe, "intermediate_size": 64, **overrides})
+    if arch == "gpt_oss":
+        return GptOssConfig(**{**ids, **shape, **moe, "intermediate_size": 64, "rope_parameters": None, **overrides})
+    if arch == "qwen3":
+        return Qwen3Config(**{**ids, **shape, "tie_word_embeddings": False, **overrides})
+    if arch == "llama":
+        return LlamaConfig(**{**ids, **shape, **overrides})
+    raise ValueError(f"unknown arch {arch!r}; choose one of sinkmoe, gpt_oss, qwen3, llama")
+
+
+def build_tiny_checkpoint(out_dir: str | Path, arch: str = "sinkmoe", seed: int = SEED, **config_overrides) -> Path:
+    """Write a random-init `arch` checkpoint plus tokenizer to `out_dir` and return the path."""
+    out_dir = Path(out_dir)
+    tokenizer = build_tokenizer()
+    config = tiny_config(arch, tokenizer, **config_overrides)
+    torch.manual_seed(seed)
+    model = AutoModelForCausalLM.from_config(config, dtype=torch.float32)
+    model.generation_config = GenerationConfig(
+        eos_token_id=tokenizer.eos_token_id, pad_token_id=tokenizer.pad_token_id, do_sample=True, max_new_tokens=64
+    )
+    model.save_pretrained(out_dir)
+    tokenizer.save_pretrained(out_dir)
+    return out_dir
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("out_dir")
+    parser.add_argument("--arch", default="sinkmoe", choices=["sinkmoe", "gpt_oss", "qwen3", "llama"])
+    parser.add_argument("--seed", type=int, default=SEED)
+    args = parser.parse_args(argv)
+    path = build_tiny_checkpoint(args.out_dir, args.arch, args.seed)
+    n_params = sum(p.numel() for p in AutoModelForCausalLM.from_pretrained(path).parameters())
+    size = sum(f.stat().st_size for f in path.iterdir())
+    print(f"wrote a {args.arch} tiny checkpoint to {path}: {n_params:,} parameters, {size / 1e6:.2f} MB on disk")
+
+
+if __name__ == "__main__":
+    main()
