@@ -5,6 +5,7 @@ Importing this package registers the `sinkmoe` model type with the Auto classes.
 
 from transformers import AutoConfig, AutoModel, AutoModelForCausalLM
 
+from . import sink_flex  # noqa: F401  (registers attn_implementation="sink_flex")
 from .configuration_sinkmoe import SinkMoeConfig
 from .modeling_sinkmoe import SinkMoeForCausalLM, SinkMoeModel, SinkMoePreTrainedModel
 

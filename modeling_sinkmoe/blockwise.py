@@ -1,0 +1,210 @@
+"""Exact blockwise attention with a differentiable log-sum-exp, in plain PyTorch (the CPU kernel and decode path).
+
+Why it exists: on CPU PyTorch refuses FlexAttention's backward and compiled CPU FlexAttention cannot return the LSE,
+so training with exact sinks would otherwise mean eager attention and S x S memory. Here queries are cut into row
+blocks, each row block visits only the key chunks the mask's block structure allows (a sliding layer costs O(S*w)),
+keeps a running max / sum (online softmax) and never holds more than one ``rows x chunk`` score tile. The backward
+recomputes the tiles from (q, k, v, out, lse), so saved memory is linear in S. The gradient that reaches the LSE
+(through the sink scale) folds into the usual ``D = rowsum(dO * O)`` term: ``dS = P * (dP - (D - dlse))``.
+
+GQA: the G query heads of one KV head are interleaved into the row axis (``[B, Hkv, S*G, D]``), so one matmul
+serves the whole group and K/V are never repeated. Tiles are evaluated in fp32 whatever the input dtype.
+
+Left out: dropout, per-head masks, score_mod-style biases other than an additive dense mask.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch.nn.attention.flex_attention import BlockMask
+
+from .masks import SinkFlexMask
+
+# Rows (queries) per block, kv positions per planning block, and the largest kv chunk one matmul sees.
+# 256 x 1024 fp32 tiles keep the working set a few MB per KV head group; larger chunks mean fewer Python steps.
+Q_BLOCK = 256
+KV_BLOCK = 128
+KV_CHUNK = 1024
+
+Plan = list[tuple[int, int, list[tuple[int, int, bool]]]]  # (q0, q1, [(k0, k1, fully_visible), ...])
+
+
+class _Tiles:
+    """Which key chunks each query block visits, and the mask to apply on each tile."""
+
+    def __init__(self, mask: SinkFlexMask | BlockMask | torch.Tensor, batch_size: int, q_len: int, kv_len: int, device):
+        self.mask, self.device = mask, device
+        if isinstance(mask, SinkFlexMask):
+            self.plan = _cached_plan(mask)
+            self.mods = {False: mask.mask_mod, True: mask.tile_mod}
+            batched = mask.padding is not None or mask.extra is not None
+            self.b = torch.arange(batch_size if batched else 1, device=device)[:, None, None]
+            self.h = torch.zeros((), dtype=torch.long, device=device)
+        elif isinstance(mask, BlockMask):  # its block structure (union over batch) picks the tiles, mask_mod masks them
+            blocks = mask.to_dense()
+            if blocks.shape[1] != 1:
+                raise ValueError("sink_flex: per-head BlockMasks are not supported by the blockwise kernel")
+            any_vis = blocks.any(0)[0].cpu()
+            q_block, kv_block = mask.BLOCK_SIZE
+            self.plan = _plan(any_vis, torch.zeros_like(any_vis), q_block, kv_block, q_len, kv_len, KV_CHUNK)
+            self.mods = {False: mask.mask_mod, True: mask.mask_mod}
+            self.b = torch.arange(blocks.shape[0], device=device)[:, None, None]
+            self.h = torch.zeros((), dtype=torch.long, device=device)
+            self.mask = None
+        else:  # dense [B|1, 1, q, kv] tensor: no sparsity, the tensor is the mask
+            if mask.dim() != 4 or mask.shape[1] != 1:
+                raise ValueError(f"sink_flex: a dense attention mask must be [batch, 1, q, kv], got {tuple(mask.shape)}")
+            chunks = [(k, min(k + KV_CHUNK, kv_len), False) for k in range(0, kv_len, KV_CHUNK)]
+            self.plan = [(q, min(q + Q_BLOCK, q_len), chunks) for q in range(0, q_len, Q_BLOCK)]
+
+    def apply(self, scores: torch.Tensor, q0: int, q1: int, k0: int, k1: int, full: bool, groups: int) -> None:
+        """Masks ``scores`` ([B, Hkv, (q1-q0)*G, k1-k0], rows interleaved by group) in place."""
+        if isinstance(self.mask, torch.Tensor):  # dense mask
+            tile = self.mask[:, 0, q0:q1, k0:k1]
+            view = scores.unflatten(2, (q1 - q0, groups))
+            if tile.dtype == torch.bool:
+                view.masked_fill_(~tile[:, None, :, None, :], float("-inf"))
+            else:  # additive mask, as eager adds it
+                view.add_(tile[:, None, :, None, :].to(scores.dtype))
+            return
+        mod = self.mods[full]
+        if mod is None:
+            return
+        qi = torch.arange(q0, q1, device=self.device)[None, :, None]
+        ki = torch.arange(k0, k1, device=self.device)[None, None, :]
+        visible = torch.broadcast_to(mod(self.b, self.h, qi, ki), (-1, q1 - q0, k1 - k0))
+        scores.unflatten(2, (q1 - q0, groups)).masked_fill_(~visible[:, None, :, None, :], float("-inf"))
+
+
+def _cached_plan(mask: SinkFlexMask) -> Plan:
+    key = ("blockwise_plan", Q_BLOCK, KV_BLOCK, KV_CHUNK)
+    if key not in mask.cache:
+        mask.cache[key] = make_plan(mask)
+    return mask.cache[key]
+
+
+def make_plan(mask: SinkFlexMask, q_block: int = Q_BLOCK, kv_block: int = KV_BLOCK, kv_chunk: int = KV_CHUNK) -> Plan:
+    """Per query block, the runs of key blocks the structure allows, split where full/partial changes and at
+    ``kv_chunk`` keys. Key blocks that are padding in every sequence of the batch are dropped."""
+    any_vis, all_vis = mask.block_structure(q_block, kv_block)
+    if mask.padding is not None:
+        n_kv = any_vis.shape[1]
+        pad = torch.nn.functional.pad(mask.padding, (0, n_kv * kv_block - mask.kv_len))
+        real = pad.view(pad.shape[0], n_kv, kv_block)
+        any_vis = any_vis & real.any(-1).any(0).cpu()[None, :]
+        all_vis = all_vis & real.all(-1).all(0).cpu()[None, :]
+    return _plan(any_vis, all_vis, q_block, kv_block, mask.q_len, mask.kv_len, kv_chunk)
+
+
+def _plan(any_vis, all_vis, q_block, kv_block, q_len, kv_len, kv_chunk) -> Plan:
+    max_run = max(1, kv_chunk // kv_block)
+    plan: Plan = []
+    for i, (row_any, row_all) in enumerate(zip(any_vis.tolist(), all_vis.tolist(), strict=True)):
+        chunks: list[tuple[int, int, bool]] = []
+        start = None
+        for j in range(len(row_any) + 1):
+            vis = j < len(row_any) and row_any[j]
+            if start is not None and (not vis or row_all[j] != row_all[start] or j - start == max_run):
+                chunks.append((start * kv_block, min(j * kv_block, kv_len), row_all[start]))
+                start = None
+            if vis and start is None:
+                start = j
+        plan.append((i * q_block, min((i + 1) * q_block, q_len), chunks))
+    return plan
+
+
+def _forward(q, k, v, tiles: _Tiles, groups: int):
+    """q: [B, Hkv, S*G, D] pre-scaled fp32, k/v: [B, Hkv, Skv, D] fp32. Returns out [B, Hkv, S*G, Dv], lse [B, Hkv, S*G]."""
+    out = q.new_zeros(*q.shape[:-1], v.shape[-1])
+    lse = q.new_full(q.shape[:-1], float("-inf"))
+    for q0, q1, chunks in tiles.plan:
+        rows = slice(q0 * groups, q1 * groups)
+        qb = q[:, :, rows]
+        m = acc = denom = None  # running max (may be -inf), numerator, denominator
+        for k0, k1, full in chunks:
+            s = torch.matmul(qb, k[:, :, k0:k1].transpose(-1, -2))
+            tiles.apply(s, q0, q1, k0, k1, full, groups)
+            m_new = s.amax(-1, keepdim=True)
+            if m is not None:
+                m_new = torch.maximum(m, m_new)
+            m_safe = m_new.masked_fill(m_new == float("-inf"), 0.0)  # rows with nothing visible yet
+            p = s.sub_(m_safe).exp_()
+            if m is None:
+                denom, acc = p.sum(-1, keepdim=True), torch.matmul(p, v[:, :, k0:k1])
+            else:
+                corr = (m - m_safe).exp_()  # exp(-inf) = 0 where nothing was visible before
+                denom = denom.mul_(corr).add_(p.sum(-1, keepdim=True))
+                acc = acc.mul_(corr).add_(torch.matmul(p, v[:, :, k0:k1]))
+            m = m_new
+        if m is None:
+            continue
+        out[:, :, rows] = acc / torch.where(denom > 0, denom, 1.0)
+        lse[:, :, rows] = (m_safe + denom.log()).squeeze(-1)
+    return out, lse
+
+
+def _backward(q, k, v, out, lse, dout, dlse, tiles: _Tiles, groups: int):
+    delta = (dout * out).sum(-1)
+    if dlse is not None:
+        delta = delta - dlse
+    lse = lse.masked_fill(lse == float("-inf"), 0.0)  # fully masked rows: every score is -inf, P = 0
+    dq, dk, dv = torch.zeros_like(q), torch.zeros_like(k), torch.zeros_like(v)
+    for q0, q1, chunks in tiles.plan:
+        rows = slice(q0 * groups, q1 * groups)
+        qb, dob = q[:, :, rows], dout[:, :, rows]
+        lb, db = lse[:, :, rows, None], delta[:, :, rows, None]
+        for k0, k1, full in chunks:
+            kc, vc = k[:, :, k0:k1], v[:, :, k0:k1]
+            s = torch.matmul(qb, kc.transpose(-1, -2))
+            tiles.apply(s, q0, q1, k0, k1, full, groups)
+            p = s.sub_(lb).exp_()
+            dv[:, :, k0:k1] += torch.matmul(p.transpose(-1, -2), dob)
+            ds = torch.matmul(dob, vc.transpose(-1, -2)).sub_(db).mul_(p)
+            dq[:, :, rows] += torch.matmul(ds, kc)
+            dk[:, :, k0:k1] += torch.matmul(ds.transpose(-1, -2), qb)
+    return dq, dk, dv
+
+
+class _BlockwiseAttention(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, q, k, v, tiles, groups):
+        out, lse = _forward(q, k, v, tiles, groups)
+        ctx.save_for_backward(q, k, v, out, lse)
+        ctx.tiles, ctx.groups = tiles, groups
+        return out, lse
+
+    @staticmethod
+    def backward(ctx, dout, dlse):
+        q, k, v, out, lse = ctx.saved_tensors
+        if dout is None:
+            dout = torch.zeros_like(out)
+        dq, dk, dv = _backward(q, k, v, out, lse, dout.contiguous(), dlse, ctx.tiles, ctx.groups)
+        return dq, dk, dv, None, None
+
+
+def blockwise_attention(
+    query: torch.Tensor,
+    key: torch.Tensor,
+    value: torch.Tensor,
+    mask: SinkFlexMask | BlockMask | torch.Tensor,
+    scale: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Exact masked attention. query [B, H, Sq, D], key/value [B, Hkv, Skv, D(v)], H a multiple of Hkv.
+
+    Returns ``(out [B, H, Sq, Dv] fp32, lse [B, H, Sq] fp32)``, both differentiable; fully masked rows give
+    out = 0 and lse = -inf.
+    """
+    b, h, sq, _ = query.shape
+    hkv, skv = key.shape[1], key.shape[2]
+    groups = h // hkv
+    # [B, H, Sq, D] -> [B, Hkv, Sq*G, D]: row s*G + g is query s of group member g (one copy, fused with upcast)
+    q = (query.float() * scale).unflatten(1, (hkv, groups)).transpose(2, 3).reshape(b, hkv, sq * groups, -1)
+    k, v = key.float().contiguous(), value.float().contiguous()
+    tiles = _Tiles(mask, b, sq, skv, query.device)
+    if torch.is_grad_enabled() and (query.requires_grad or key.requires_grad or value.requires_grad):
+        out, lse = _BlockwiseAttention.apply(q, k, v, tiles, groups)
+    else:
+        out, lse = _forward(q, k, v, tiles, groups)
+    out = out.unflatten(2, (sq, groups)).transpose(2, 3).reshape(b, h, sq, -1)
+    lse = lse.unflatten(2, (sq, groups)).transpose(2, 3).reshape(b, h, sq)
+    return out, lse

@@ -1,0 +1,166 @@
+"""The ``sink_flex`` attention backend for transformers: exact learned attention sinks without S x S memory.
+
+Registered on import as ``attn_implementation="sink_flex"`` (attention function and mask function). Semantics are
+eager attention with a zero-value sink logit ``s_h`` per head: ``O = sigmoid(lse - s_h) * O_std`` with ``lse`` the
+fp32 log-sum-exp of the visible scores, mask = causal AND (sliding window OR key < p) AND padding (p is
+``config.visible_prefix_length``, 0 for models without it). Models without sinks (``s_aux=None``) get plain attention.
+
+Kernels (see :func:`_select_kernel`): ``flex`` = compiled FlexAttention with an analytic, cached BlockMask
+(:mod:`.flex_cuda`), the default on CUDA; ``blockwise`` = exact row-block / key-chunk attention in plain PyTorch with a
+recomputing backward (:mod:`.blockwise`), the default on CPU and the decode path (few queries, no grad) everywhere.
+Override with the env var ``SINK_FLEX_KERNEL=flex|blockwise|auto`` (wins) or a config attribute ``sink_flex_kernel``.
+A dense 4D tensor mask is accepted and runs on the blockwise kernel without block skipping; a BlockMask is passed
+through to flex (or its block structure drives the blockwise kernel). Dropout is not supported.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import torch
+from torch.nn.attention.flex_attention import BlockMask
+from transformers import AttentionInterface, AttentionMaskInterface
+from transformers.masking_utils import bidirectional_mask_function, causal_mask_function, prepare_padding_mask
+
+from . import flex_cuda
+from .blockwise import blockwise_attention
+from .masks import SinkFlexMask, offset_mask, recognize_mask_function
+
+KERNEL_ENV = "SINK_FLEX_KERNEL"
+KERNELS = ("auto", "flex", "blockwise")
+SUPPORTED_DEVICES = ("cpu", "cuda")
+DECODE_MAX_QUERIES = 16  # at most this many queries and no grad: the blockwise path beats compiling flex per length
+
+
+def sink_rescale(out: torch.Tensor, lse: torch.Tensor, sinks: torch.Tensor | None) -> torch.Tensor:
+    """``out [B, H, S, D] * sigmoid(lse - s_h)`` in fp32: the sink's share of the softmax mass is removed exactly.
+
+    sigmoid(lse - s) = exp(lse) / (exp(lse) + exp(s)); a row with nothing visible has lse = -inf and gives 0.
+    """
+    if sinks is None:
+        return out
+    return out.float() * torch.sigmoid(lse - sinks.float()[:, None]).unsqueeze(-1)
+
+
+def _flex_sink(query, key, value, block_mask, scale, sinks):
+    out, lse = flex_cuda.flex_attention_lse(query, key, value, block_mask, scale)
+    return sink_rescale(out, lse, sinks).to(query.dtype)
+
+
+@functools.cache
+def _compiled_flex_sink():
+    # One compiled region for flex + sink rescale; the LSE stays fp32 inside it.
+    return torch.compile(_flex_sink)
+
+
+def _select_kernel(module: torch.nn.Module, query: torch.Tensor, needs_grad: bool) -> str:
+    device = query.device.type
+    if device not in SUPPORTED_DEVICES:
+        raise ValueError(f"sink_flex: unsupported device {query.device} (supported: {', '.join(SUPPORTED_DEVICES)})")
+    config = getattr(module, "config", None)
+    choice = os.environ.get(KERNEL_ENV) or getattr(config, "sink_flex_kernel", None) or "auto"
+    if choice not in KERNELS:
+        raise ValueError(f"sink_flex: unknown kernel {choice!r} from {KERNEL_ENV} / config.sink_flex_kernel, use {KERNELS}")
+    if choice == "auto":
+        decoding = query.shape[2] <= DECODE_MAX_QUERIES and not needs_grad
+        return "flex" if device == "cuda" and not decoding else "blockwise"
+    if choice == "flex" and device == "cpu" and needs_grad:
+        raise ValueError(
+            "sink_flex: the flex kernel has no backward on CPU (PyTorch refuses it); "
+            f"use {KERNEL_ENV}=blockwise (the CPU default) or run under torch.no_grad()"
+        )
+    return choice
+
+
+def _as_mask(attention_mask, module, query, key, sliding_window) -> SinkFlexMask | BlockMask | torch.Tensor:
+    if isinstance(attention_mask, (SinkFlexMask, BlockMask)):
+        return attention_mask
+    if isinstance(attention_mask, torch.Tensor):
+        return attention_mask[:, :, :, : key.shape[-2]]
+    if attention_mask is None:  # called without a mask: causal, queries aligned to the end of the keys
+        q_len, kv_len = query.shape[2], key.shape[2]
+        prefix = int(getattr(getattr(module, "config", None), "visible_prefix_length", 0) or 0)
+        return SinkFlexMask(query.shape[0], q_len, kv_len, kv_len - q_len, 0, sliding_window, prefix, None, None)
+    raise TypeError(
+        "sink_flex: attention_mask must be a SinkFlexMask (built by the registered mask function), a BlockMask, "
+        f"a 4D tensor or None, got {type(attention_mask).__name__}"
+    )
+
+
+def sink_flex_attention_forward(
+    module: torch.nn.Module,
+    query: torch.Tensor,
+    key: torch.Tensor,
+    value: torch.Tensor,
+    attention_mask: SinkFlexMask | BlockMask | torch.Tensor | None,
+    scaling: float | None = None,
+    dropout: float = 0.0,
+    sliding_window: int | None = None,
+    s_aux: torch.Tensor | None = None,
+    **kwargs,
+) -> tuple[torch.Tensor, None]:
+    """transformers attention function. query [B, H, Sq, D], key/value [B, Hkv, Skv, D] -> ([B, Sq, H, Dv], None)."""
+    if dropout > 0:
+        raise ValueError(f"sink_flex: attention dropout is not supported (got dropout={dropout}); set it to 0")
+    if query.shape[-1] != key.shape[-1]:
+        raise ValueError(f"sink_flex: head_dim mismatch, query has {query.shape[-1]} and key has {key.shape[-1]}")
+    if query.shape[1] % key.shape[1] or key.shape[1] != value.shape[1] or key.shape[2] != value.shape[2]:
+        raise ValueError(
+            f"sink_flex: incompatible shapes query {tuple(query.shape)}, key {tuple(key.shape)}, value {tuple(value.shape)}"
+        )
+    if s_aux is not None and s_aux.shape != (query.shape[1],):
+        raise ValueError(f"sink_flex: s_aux must have one sink logit per query head, got shape {tuple(s_aux.shape)}")
+    scale = query.shape[-1] ** -0.5 if scaling is None else scaling
+    mask = _as_mask(attention_mask, module, query, key, sliding_window)
+    needs_grad = torch.is_grad_enabled() and any(
+        t is not None and t.requires_grad for t in (query, key, value, s_aux)
+    )
+    kernel = _select_kernel(module, query, needs_grad)
+
+    if kernel == "flex" and not isinstance(mask, torch.Tensor):
+        block_mask = mask if isinstance(mask, BlockMask) else flex_cuda.block_mask_for(mask, query.device)
+        flex = _compiled_flex_sink() if query.device.type == "cuda" else _flex_sink
+        out = flex(query, key, value, block_mask, scale, s_aux)
+    else:
+        out, lse = blockwise_attention(query, key, value, mask, scale)
+        out = sink_rescale(out, lse, s_aux).to(query.dtype)
+    return out.transpose(1, 2).contiguous(), None
+
+
+def sink_flex_mask(
+    batch_size: int,
+    q_length: int,
+    kv_length: int,
+    q_offset: int | torch.Tensor = 0,
+    kv_offset: int = 0,
+    mask_function=causal_mask_function,
+    attention_mask: torch.Tensor | None = None,
+    local_size: int | None = None,
+    config=None,
+    **kwargs,
+) -> SinkFlexMask:
+    """transformers mask function: a :class:`SinkFlexMask` instead of a [B, 1, q, kv] tensor.
+
+    ``local_size`` is set by transformers on sliding layers. When ``mask_function`` is a pattern we recognize the mask
+    is analytic; otherwise it is kept (with offsets) and evaluated exactly on every visited tile.
+    """
+    if not getattr(config, "is_causal", True) or mask_function is bidirectional_mask_function:
+        raise ValueError("sink_flex: only causal attention is supported (got a bidirectional mask request)")
+    q_offset, kv_offset = int(q_offset), int(kv_offset)
+    recognized = recognize_mask_function(mask_function)
+    if recognized is not None:
+        (window, prefix), extra = recognized, None
+    else:
+        window = local_size
+        prefix = int(getattr(config, "visible_prefix_length", 0) or 0)
+        extra = offset_mask(mask_function, q_offset, kv_offset)
+    padding = None
+    if attention_mask is not None:
+        padding = prepare_padding_mask(attention_mask, kv_length, kv_offset)[:, kv_offset : kv_offset + kv_length]
+        padding = None if bool(padding.all()) else padding.to(torch.bool)
+    return SinkFlexMask(batch_size, q_length, kv_length, q_offset, kv_offset, window, prefix, padding, extra)
+
+
+AttentionInterface.register("sink_flex", sink_flex_attention_forward)
+AttentionMaskInterface.register("sink_flex", sink_flex_mask)
