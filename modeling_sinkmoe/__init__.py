@@ -1,6 +1,7 @@
 """SinkMoe: a small gpt-oss-like MoE causal-LM family, and the `sink_flex` attention backend.
 
-Importing this package registers the `sinkmoe` model type with the Auto classes.
+Importing this package registers the `sinkmoe` model type with the Auto classes and the `sink_flex` attention
+backend with transformers' AttentionInterface / AttentionMaskInterface, for any model.
 """
 
 from transformers import AutoConfig, AutoModel, AutoModelForCausalLM

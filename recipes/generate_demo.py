@@ -10,7 +10,6 @@ import tempfile
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch  # noqa: E402
-from transformers import AttentionInterface  # noqa: E402
 
 import modeling_sinkmoe  # noqa: E402, F401  (registers the model type and the sink_flex backend)
 from modeling_sinkmoe.loading import load_model_and_tokenizer  # noqa: E402
@@ -20,10 +19,10 @@ from modeling_sinkmoe.tiny import build_tiny_checkpoint  # noqa: E402
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model_name_or_path", help="checkpoint to load; default: build the tiny one")
-    parser.add_argument("--attn_implementation", default=None, help="default: sink_flex when registered, else eager")
+    parser.add_argument("--attn_implementation", default="sink_flex", help="eager, sink_flex, flex_attention, ...")
     parser.add_argument("--max_new_tokens", type=int, default=24)
     args = parser.parse_args()
-    attn = args.attn_implementation or ("sink_flex" if "sink_flex" in AttentionInterface._global_mapping else "eager")
+    attn = args.attn_implementation
     path = args.model_name_or_path or build_tiny_checkpoint(tempfile.mkdtemp(prefix="sinkmoe-tiny-"))
     model, tokenizer = load_model_and_tokenizer(path, attn_implementation=attn)
     messages = [{"role": "system", "content": "You are a retail customer-service agent."},
