@@ -18,6 +18,13 @@ import os
 
 os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
 
+from loguru import logger  # noqa: E402
+
+# tau2 logs every tool response at DEBUG level (and its registry and a missing .env at import): that floods
+# stderr and costs time per step in rollouts. Silence only tau2's loggers, before any tau2 module is imported;
+# ``loguru.logger.enable("tau2")`` turns them back on.
+logger.disable("tau2")
+
 from gymnasium.envs.registration import register, registry  # noqa: E402
 
 from envs.toy import ToyToolEnv, toy_tasks  # noqa: E402

@@ -1,0 +1,191 @@
+"""``Tau2Env``: a tau2-bench domain (retail, airline, mock) as a dual-control Gymnasium environment.
+
+One episode is one tau2 task: the agent talks to a user simulator and calls the domain's real tools on its
+own fresh copy of the domain DB; at the end tau2's own evaluator (``evaluate_simulation`` with
+``EvaluationType.ALL``) grades the recorded tau2 trajectory. The env does not generate agent turns, render,
+or support tasks that need user-side tools (telecom) or start mid-conversation.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+import uuid
+from typing import Any
+
+import gymnasium as gym
+from gymnasium.error import ResetNeeded
+from pydantic import ValidationError
+from tau2.data_model.message import AssistantMessage, ToolCall, UserMessage
+from tau2.data_model.simulation import SimulationRun, TerminationReason
+from tau2.evaluator.evaluator import EvaluationType, evaluate_simulation
+from tau2.user.base import OUT_OF_SCOPE, STOP, TRANSFER
+from tau2.utils.utils import get_now
+
+from envs.spaces import AssistantAction, ChatMessages, ParsedAction, ToolCallRequest, parse_action, tool_message
+from envs.tasks import domain_data, fresh_environment, get_task, grading_domain, split_ids
+from envs.tool_exec import run_tool_call
+from envs.users import GREETING, UserSimulator, make_user
+
+# Our termination reasons, and the tau2 reason each is graded under (tau2 folds all user tokens into USER_STOP
+# and grades anything but an agent or user stop as 0).
+TERMINATION_REASONS = {
+    "agent_stop": TerminationReason.AGENT_STOP,
+    "user_stop": TerminationReason.USER_STOP,
+    "user_transfer": TerminationReason.USER_STOP,
+    "user_out_of_scope": TerminationReason.USER_STOP,
+    "max_turns": TerminationReason.MAX_STEPS,
+}
+_USER_TOKENS = ((STOP, "user_stop"), (TRANSFER, "user_transfer"), (OUT_OF_SCOPE, "user_out_of_scope"))
+
+
+class Tau2Env(gym.Env):
+    """A tau2 domain and task split behind ``reset``/``step``.
+
+    Args:
+        domain: tau2 domain name (``"retail"``, ``"airline"`` or ``"mock"``).
+        split: task split from tau2's ``split_tasks.json`` (``"train"``, ``"test"``, ``"base"``), used when
+            ``reset`` samples a task; ``options={"task_id": ...}`` may name any task of the domain.
+        user: ``"scripted"``, ``"hf"``, ``"openai"`` or a ``UserSimulator`` instance; ``user_kwargs`` go to it.
+        max_turns: agent actions per episode; the episode is truncated (reward 0, as tau2's max steps) after it.
+        tool_timeout_s: time limit of a tool call that has to run isolated (see ``envs.tool_exec``).
+
+    Observations, actions and ``info`` follow the "Environment protocol" of the design doc: counters
+    ``turns``, ``tool_calls``, ``invalid_actions`` and ``tool_errors`` in every ``info``; on the final step
+    ``termination_reason`` (a key of ``TERMINATION_REASONS``) and ``reward_info`` (tau2's ``RewardInfo``).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, domain: str = "retail", split: str = "train", user: str | UserSimulator = "scripted",
+                 max_turns: int = 40, tool_timeout_s: float = 2.0, **user_kwargs: Any):
+        if max_turns < 1:
+            raise ValueError(f"max_turns must be >= 1, got {max_turns}")
+        self.domain, self.split, self.max_turns, self.tool_timeout_s = domain, split, max_turns, tool_timeout_s
+        self._data = domain_data(domain)
+        self._task_ids = split_ids(domain, split)
+        self._grading_domain = grading_domain(domain)
+        self.user = user if isinstance(user, UserSimulator) else make_user(user, **user_kwargs)
+        self.observation_space = ChatMessages()
+        self.action_space = AssistantAction()
+        self.simulation: SimulationRun | None = None
+        self._done = True
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        if options.get("domain", self.domain) != self.domain:
+            raise ValueError(f"Task row for domain {options['domain']!r} passed to a {self.domain!r} Tau2Env.")
+        task_id = options.get("task_id")
+        if task_id is None:
+            task_id = self._task_ids[int(self.np_random.integers(len(self._task_ids)))]
+        self.task = get_task(self.domain, str(task_id))
+        self._environment = fresh_environment(self.domain)
+        initial = self.task.initial_state
+        if initial is not None:
+            self._environment.set_state(initial.initialization_data, initial.initialization_actions, [])
+        first = self.user.reset(self.task, self.np_random)
+        self._dialogue = [{"role": "assistant", "content": GREETING}, {"role": "user", "content": first}]
+        self._trajectory = [AssistantMessage(role="assistant", content=GREETING), UserMessage(role="user", content=first)]
+        self._counts = dict.fromkeys(("turns", "tool_calls", "invalid_actions", "tool_errors"), 0)
+        self._start_time, self._start = get_now(), time.perf_counter()
+        self._done = False
+        observation = [{"role": "system", "content": self._data.system_prompt}, {"role": "user", "content": first}]
+        return observation, self._info()
+
+    def step(self, action: Any):
+        if self._done:
+            raise ResetNeeded("Tau2Env: the episode is over (or never started); call reset() before step().")
+        self._counts["turns"] += 1
+        parsed = parse_action(action, call_id_prefix=f"call_{self._counts['turns']}")
+        reason = None
+        if parsed.error:
+            self._counts["invalid_actions"] += 1
+            observation = [tool_message(None, "invalid_action", parsed.error)]
+        elif parsed.tool_calls:
+            observation = self._run_tools(parsed)
+            reason = "agent_stop" if parsed.has_text and STOP in parsed.content else None
+        else:
+            observation, reason = self._talk(parsed.content)
+        if reason is None and self._counts["turns"] >= self.max_turns:
+            return self._finish(observation, "max_turns")
+        if reason is not None:
+            return self._finish(observation, reason)
+        return observation, 0.0, False, False, self._info()
+
+    # ------------------------------------------------------------------------------------------ handlers
+
+    def _talk(self, content: str) -> tuple[list[dict], str | None]:
+        """A text reply: the agent's stop token ends the episode, otherwise the user simulator answers."""
+        self._trajectory.append(AssistantMessage(role="assistant", content=content))
+        if STOP in content:
+            return [], "agent_stop"
+        self._dialogue.append({"role": "assistant", "content": content})
+        reply = self.user.respond(copy.deepcopy(self._dialogue)).strip() or "..."
+        self._dialogue.append({"role": "user", "content": reply})
+        self._trajectory.append(UserMessage(role="user", content=reply))
+        reason = next((name for token, name in _USER_TOKENS if token in reply), None)
+        return [{"role": "user", "content": reply}], reason
+
+    def _run_tools(self, parsed: ParsedAction) -> list[dict]:
+        """Execute each call on the tau2 environment; record the ones tau2 can replay in the trajectory."""
+        observation, calls, results = [], [], []
+        for request in parsed.tool_calls:
+            self._counts["tool_calls"] += 1
+            if request.error:  # malformed: never reached tau2, so it is not part of the tau2 trajectory
+                self._counts["invalid_actions"] += 1
+                self._counts["tool_errors"] += 1
+                observation.append(tool_message(request.id, request.name or "invalid_tool_call", request.error))
+                continue
+            call = ToolCall(id=request.id, name=request.name, arguments=request.arguments)
+            message, status = run_tool_call(self._environment, call, self.tool_timeout_s)
+            self._counts["invalid_actions"] += int(status != "ok" or self._bad_arguments(request))
+            self._counts["tool_errors"] += int(message.error)
+            if status != "timeout":  # a call that hung would hang tau2's replay of the trajectory too
+                calls.append(call)
+                results.append(message)
+            observation.append(tool_message(call.id, call.name, message.content or ""))
+        if calls or parsed.has_text:
+            self._trajectory.append(AssistantMessage(role="assistant", content=parsed.content, tool_calls=calls or None))
+            self._trajectory.extend(results)
+        return observation
+
+    def _bad_arguments(self, request: ToolCallRequest) -> bool:
+        """Unknown tool, or arguments missing, extra or of the wrong type for the tool's signature."""
+        params = self._data.tool_params.get(request.name)
+        if params is None or set(request.arguments) - set(params.model_fields):
+            return True
+        try:
+            params.model_validate(request.arguments)
+        except ValidationError:
+            return True
+        return False
+
+    # ------------------------------------------------------------------------------------------ ending
+
+    def _finish(self, observation: list[dict], reason: str):
+        self._done = True
+        self.simulation = SimulationRun(
+            id=str(uuid.uuid4()), task_id=self.task.id, start_time=self._start_time, end_time=get_now(),
+            duration=time.perf_counter() - self._start, termination_reason=TERMINATION_REASONS[reason],
+            messages=self._trajectory,
+        )
+        reward_info = self._grade(self.simulation)
+        info = self._info()
+        info["termination_reason"] = reason
+        info["reward_info"] = reward_info
+        truncated = reason == "max_turns"
+        return observation, float(reward_info["reward"]), not truncated, truncated, info
+
+    def _grade(self, simulation: SimulationRun) -> dict:
+        """tau2's programmatic grade of the episode; a trajectory tau2 cannot replay scores 0 with the reason."""
+        try:
+            result = evaluate_simulation(simulation, self.task, EvaluationType.ALL, solo_mode=False,
+                                         domain=self._grading_domain)
+        except Exception as exc:  # e.g. a tool that raised past tau2's handling raises again on replay
+            return {"reward": 0.0, "error": f"tau2 could not grade this trajectory: {type(exc).__name__}: {exc}"}
+        simulation.reward_info = result
+        return result.model_dump(mode="json")
+
+    def _info(self) -> dict:
+        return {"task_id": self.task.id, "tools": copy.deepcopy(list(self._data.tool_schemas)), **self._counts}

@@ -1,0 +1,211 @@
+"""User simulators for dual-control tau2 episodes behind one interface: scripted (offline), hf (local model), openai.
+
+A simulator sees only the text dialogue (tau2's user never sees the agent's tool calls): ``reset(task, rng)``
+returns the user's first message after tau2's default agent greeting, ``respond(dialogue)`` the next one, where
+``dialogue`` is the OpenAI-format list of ``assistant``/``user`` text messages so far, from the agent's side.
+A user ends the episode by including tau2's ``###STOP###``, ``###TRANSFER###`` or ``###OUT-OF-SCOPE###``.
+Endpoint failures raise ``UserSimulatorError``; this module never grades or touches the tau2 environment.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from abc import ABC, abstractmethod
+from typing import Any
+
+import numpy as np
+from tau2.data_model.message import AssistantMessage, SystemMessage, UserMessage
+from tau2.data_model.tasks import StructuredUserInstructions, Task
+from tau2.orchestrator.orchestrator import DEFAULT_FIRST_AGENT_MESSAGE
+from tau2.user.base import OUT_OF_SCOPE, STOP, TRANSFER, UserState
+from tau2.user.user_simulator import UserSimulator as Tau2UserSimulator
+
+GREETING = DEFAULT_FIRST_AGENT_MESSAGE.content
+STOP_TOKENS = (STOP, TRANSFER, OUT_OF_SCOPE)
+
+
+class UserSimulatorError(RuntimeError):
+    """The user simulator could not produce a message (e.g. its endpoint is unreachable)."""
+
+
+class UserSimulator(ABC):
+    """Plays the customer of one task at a time."""
+
+    def reset(self, task: Task, rng: np.random.Generator) -> str:
+        """Start playing ``task``; return the user's reply to tau2's default greeting."""
+        self.task, self.rng = task, rng
+        return self.respond([{"role": "assistant", "content": GREETING}])
+
+    @abstractmethod
+    def respond(self, dialogue: list[dict]) -> str:
+        """The user's next message given the text dialogue so far (its last message is the agent's)."""
+
+
+def make_user(kind: str = "scripted", **kwargs: Any) -> UserSimulator:
+    """``kind`` is ``"scripted"``, ``"hf"`` or ``"openai"``; ``kwargs`` go to that simulator's constructor."""
+    kinds = {"scripted": ScriptedUser, "hf": HFUser, "openai": OpenAIUser}
+    if kind not in kinds:
+        raise ValueError(f"Unknown user simulator {kind!r}; choose one of {', '.join(kinds)}.")
+    return kinds[kind](**kwargs)
+
+
+def scenario_prompt(task: Task) -> str:
+    """tau2's user-simulator system prompt (its global guidelines plus the task scenario), as tau2 builds it."""
+    return Tau2UserSimulator(instructions=str(task.user_scenario)).system_prompt
+
+
+# --------------------------------------------------------------------------------------------------- scripted
+
+_DONE = re.compile(r"anything else|is there more|have a (nice|great|good) day|all set|completed|been (processed|done)", re.I)
+_TRANSFER = re.compile(r"transfer(red|ring)? (you )?to a human|human agent", re.I)
+_CONFIRM = re.compile(r"\b(confirm|proceed|shall i|should i|would you like|do you want|yes/no|\(yes\)|go ahead)\b", re.I)
+_IDENTITY = re.compile(r"\b(name|zip|email|e-mail|user id|identify|identity|verify|authenticat\w*|account)\b", re.I)
+_PRONOUNS = ((r"\byou are\b", "I am"), (r"\byou're\b", "I'm"), (r"\byou were\b", "I was"), (r"\byourself\b", "myself"),
+             (r"\byours\b", "mine"), (r"\byour\b", "my"), (r"\byou\b", "I"))
+
+
+def first_person(text: str) -> str:
+    """Turn tau2's second-person scenario text ("You received your order") into the user's voice."""
+    for pattern, replacement in _PRONOUNS:
+        text = re.sub(pattern, lambda m, r=replacement: r if m.group(0)[0].islower() else r[0].upper() + r[1:], text,
+                      flags=re.I)
+    return text
+
+
+class ScriptedUser(UserSimulator):
+    """A deterministic, offline customer driven by the task's structured instructions.
+
+    Opens with the reason for calling; answers identity questions with its known info; says yes to
+    confirmations; ends with ``###TRANSFER###`` when transferred and ``###STOP###`` when the agent wraps up or
+    after ``max_turns`` replies. Anything else gets its reason for calling again. It does not follow the finer
+    scenario conditions ("if the agent asks twice, ..."); use an LLM user for that.
+    """
+
+    def __init__(self, max_turns: int = 30):
+        self.max_turns = max_turns
+
+    def reset(self, task: Task, rng: np.random.Generator) -> str:
+        instructions = task.user_scenario.instructions
+        if isinstance(instructions, StructuredUserInstructions):
+            self._reason = first_person(instructions.reason_for_call.strip())
+            self._known = first_person((instructions.known_info or "").strip())
+        else:  # free-text scenarios (e.g. the mock domain) carry no separate known info
+            self._reason, self._known = first_person(str(instructions).strip()), ""
+        self._turns = 0
+        return super().reset(task, rng)
+
+    def respond(self, dialogue: list[dict]) -> str:
+        self._turns += 1
+        text = dialogue[-1]["content"] if dialogue else ""
+        if len(dialogue) <= 1:
+            return f"Hi! {self._reason}"
+        if self._turns > self.max_turns:
+            return f"I have to go now. {STOP}"
+        if _TRANSFER.search(text):
+            return TRANSFER
+        if _CONFIRM.search(text):
+            return "Yes, please go ahead."
+        if _IDENTITY.search(text) and self._known:
+            return self._known
+        if _DONE.search(text):
+            return f"No, that's all. Thank you! {STOP}"
+        return self._reason
+
+
+# --------------------------------------------------------------------------------------------------- hf
+
+
+class HFUser(UserSimulator):
+    """A local transformers causal LM playing the user with tau2's user guidelines and the task scenario.
+
+    ``model`` is a checkpoint path or a loaded model (then pass ``tokenizer``). The dialogue is shown with
+    roles flipped (the agent speaks as ``user``), as tau2 does for its LLM user. Greedy unless ``temperature``.
+    """
+
+    def __init__(self, model: Any, tokenizer: Any = None, max_new_tokens: int = 128, temperature: float = 0.0,
+                 device: str | None = None, **model_kwargs: Any):
+        import torch
+        from transformers import AutoModelForCausalLM, AutoTokenizer
+
+        if isinstance(model, str):
+            tokenizer = tokenizer or AutoTokenizer.from_pretrained(model)
+            model = AutoModelForCausalLM.from_pretrained(model, **model_kwargs)
+        if tokenizer is None:
+            raise ValueError("HFUser needs a tokenizer when given a loaded model.")
+        self.model, self.tokenizer = model.to(device) if device else model, tokenizer
+        self.max_new_tokens, self.temperature = max_new_tokens, temperature
+        self._torch = torch
+        self.model.eval()
+
+    def reset(self, task: Task, rng: np.random.Generator) -> str:
+        self._system = scenario_prompt(task)
+        self._seed = int(rng.integers(2**31))
+        return super().reset(task, rng)
+
+    def respond(self, dialogue: list[dict]) -> str:
+        flipped = [{"role": "user" if m["role"] == "assistant" else "assistant", "content": m["content"]} for m in dialogue]
+        messages = [{"role": "system", "content": self._system}, *flipped]
+        if getattr(self.tokenizer, "chat_template", None):
+            input_ids = self.tokenizer.apply_chat_template(messages, add_generation_prompt=True, return_tensors="pt",
+                                                           return_dict=True)["input_ids"]
+        else:
+            text = "\n".join(f"{m['role']}: {m['content']}" for m in messages) + "\nassistant:"
+            input_ids = self.tokenizer(text, return_tensors="pt")["input_ids"]
+        input_ids = input_ids.to(self.model.device)
+        sampling = {"do_sample": True, "temperature": self.temperature} if self.temperature > 0 else {"do_sample": False}
+        self._torch.manual_seed(self._seed + len(dialogue))
+        with self._torch.no_grad():
+            output = self.model.generate(input_ids, max_new_tokens=self.max_new_tokens,
+                                         pad_token_id=self._pad_id(), **sampling)
+        reply = self.tokenizer.decode(output[0, input_ids.shape[1]:], skip_special_tokens=True).strip()
+        # tau2 rejects an empty user message; a model that says nothing is read as a user who has nothing to add.
+        return reply or "..."
+
+    def _pad_id(self) -> int | None:
+        pad = self.tokenizer.pad_token_id
+        return pad if pad is not None else self.tokenizer.eos_token_id
+
+
+# --------------------------------------------------------------------------------------------------- openai
+
+
+class OpenAIUser(UserSimulator):
+    """tau2's own LLM ``UserSimulator`` against any OpenAI-compatible endpoint (e.g. a vLLM server).
+
+    Each call gets ``timeout_s``; a failed call is retried ``max_retries`` times with a short backoff, then
+    ``UserSimulatorError`` names the endpoint and the last error. (litellm's own retries are turned off so
+    the bound is ours.)
+    """
+
+    def __init__(self, model: str, api_base: str, api_key: str = "EMPTY", temperature: float = 0.0,
+                 max_retries: int = 2, timeout_s: float = 60.0, backoff_s: float = 0.5, **llm_args: Any):
+        self.api_base, self.max_retries, self.backoff_s = api_base, max_retries, backoff_s
+        # litellm routes "openai/<name>" with an api_base to any OpenAI-compatible server.
+        self.model = model if model.startswith(("openai/", "hosted_vllm/")) else f"openai/{model}"
+        self.llm_args = {"api_base": api_base, "api_key": api_key, "temperature": temperature, "timeout": timeout_s,
+                         "num_retries": 0, "max_retries": 0, **llm_args}
+
+    def reset(self, task: Task, rng: np.random.Generator) -> str:
+        self._user = Tau2UserSimulator(instructions=str(task.user_scenario), llm=self.model, llm_args=self.llm_args)
+        self._user.set_seed(int(rng.integers(2**31)))
+        return super().reset(task, rng)
+
+    def respond(self, dialogue: list[dict]) -> str:
+        history = [AssistantMessage(role="assistant", content=m["content"]) if m["role"] == "assistant"
+                   else UserMessage(role="user", content=m["content"]) for m in dialogue]
+        state = UserState(system_messages=[SystemMessage(role="system", content=self._user.system_prompt)],
+                          messages=history[:-1])
+        error: Exception | None = None
+        for attempt in range(self.max_retries + 1):
+            try:
+                message, _ = self._user.generate_next_message(history[-1], state.model_copy(deep=True))
+                return message.content or "..."
+            except Exception as exc:  # litellm raises its own hierarchy; any failure here is an endpoint failure
+                error = exc
+                if attempt < self.max_retries:
+                    time.sleep(self.backoff_s * 2**attempt)
+        raise UserSimulatorError(
+            f"user simulator endpoint {self.api_base} (model {self.model}) failed after {self.max_retries + 1} "
+            f"attempts: {type(error).__name__}: {error}"
+        ) from error
