@@ -1,0 +1,293 @@
+"""Tau2Env on the real tau2-bench retail domain: protocol, oracle scores, grading, bad input, isolation, users."""
+
+import json
+import time
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.error import ResetNeeded
+from gymnasium.utils.env_checker import check_env
+from tau2.data_model.message import ToolCall
+from tau2.registry import registry
+
+import envs
+from envs.oracle import OracleAgent, final_message
+from envs.tasks import domain_data, fresh_environment, load_tasks
+from envs.users import ScriptedUser, UserSimulatorError, make_user
+
+# Every retail task is attainable by the oracle: tau2's retail grading is DB hash + communicate_info
+# substrings, both reproducible from the gold actions. (The empty list keeps this check explicit.)
+UNATTAINABLE_RETAIL = {}
+
+
+@pytest.fixture(scope="module")
+def env():
+    return envs.Tau2Env(domain="retail", split="base", max_turns=60)
+
+
+def _call(name, arguments, call_id="c1"):
+    if not isinstance(arguments, str):
+        arguments = json.dumps(arguments)
+    return {"role": "assistant", "content": None,
+            "tool_calls": [{"id": call_id, "type": "function", "function": {"name": name, "arguments": arguments}}]}
+
+
+def _run(env, task_id, actions):
+    """Play ``actions`` (an iterator) until the episode ends; return the last step."""
+    obs, info = env.reset(options={"task_id": task_id})
+    for action in actions:
+        obs, reward, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            return obs, reward, terminated, truncated, info
+    raise AssertionError("episode did not end")
+
+
+def _oracle_actions(task):
+    agent = OracleAgent(task)
+    return [agent.act() for _ in range(len(agent))]
+
+
+# ------------------------------------------------------------------------------------------ data and protocol
+
+
+def test_retail_splits_match_tau2():
+    train, test, base = (load_tasks("retail", s)["task_id"] for s in ("train", "test", "base"))
+    assert (len(train), len(test), len(base)) == (74, 40, 114)
+    assert not set(train) & set(test) and set(train) | set(test) == set(base)
+
+
+@pytest.mark.parametrize("env_id", sorted(envs.ENV_IDS))
+def test_registered_ids_pass_check_env(env_id):
+    check_env(gym.make(env_id).unwrapped)
+
+
+def test_reset_returns_policy_user_message_and_tools(env):
+    obs, info = env.reset(options={"task_id": "0"})
+    assert [m["role"] for m in obs] == ["system", "user"]
+    assert domain_data("retail").policy in obs[0]["content"]
+    assert "W2378156" in obs[1]["content"]  # the scripted user opens with the task's reason for calling
+    names = {t["function"]["name"] for t in info["tools"]}
+    assert len(names) == 15 and "exchange_delivered_order_items" in names
+    assert all(t["type"] == "function" and "parameters" in t["function"] for t in info["tools"])
+    assert (info["turns"], info["tool_calls"], info["invalid_actions"]) == (0, 0, 0)
+
+
+def test_reset_samples_from_split_with_np_random():
+    env = envs.Tau2Env(domain="retail", split="test")
+    test_ids = set(load_tasks("retail", "test")["task_id"])
+    seen = {env.reset(seed=s)[1]["task_id"] for s in range(12)}
+    assert seen <= test_ids and len(seen) > 1
+    assert env.reset(seed=3)[1]["task_id"] == env.reset(seed=3)[1]["task_id"]
+
+
+def test_dataset_rows_are_reset_options():
+    env = envs.Tau2Env(domain="retail", split="train")
+    row = load_tasks("retail", "train")[5]
+    assert env.reset(options=row)[1]["task_id"] == row["task_id"]
+
+
+def test_tool_message_text_is_tau2s(env):
+    env.reset(options={"task_id": "0"})
+    obs, reward, terminated, _, info = env.step(_call("get_order_details", {"order_id": "#W2378156"}))
+    stock = registry.get_env_constructor("retail")().get_response(
+        ToolCall(id="c1", name="get_order_details", arguments={"order_id": "#W2378156"}))
+    assert obs == [{"role": "tool", "name": "get_order_details", "content": stock.content, "tool_call_id": "c1"}]
+    assert (reward, terminated, info["tool_calls"], info["invalid_actions"]) == (0.0, False, 1, 0)
+
+
+# ------------------------------------------------------------------------------------------ oracle and grading
+
+
+def test_oracle_scores_one_on_every_attainable_retail_task(env):
+    failures = {}
+    for task_id in load_tasks("retail", "base")["task_id"]:
+        _, reward, terminated, _, info = _run(env, task_id, _oracle_actions(domain_data("retail").tasks[task_id]))
+        assert terminated and info["termination_reason"] == "agent_stop"
+        if reward != 1.0:
+            failures[task_id] = info["reward_info"]
+    assert set(failures) == set(UNATTAINABLE_RETAIL), failures
+
+
+def test_wrong_write_scores_zero(env):
+    task = domain_data("retail").tasks["5"]  # gold: return water bottle 8538875209 to paypal_7644869
+    actions = _oracle_actions(task)
+    write = next(a for a in actions if a.get("tool_calls") and a["tool_calls"][0]["function"]["name"].startswith("return"))
+    args = json.loads(write["tool_calls"][0]["function"]["arguments"])
+    write["tool_calls"][0]["function"]["arguments"] = json.dumps({**args, "payment_method_id": "credit_card_0000000"})
+    _, reward, terminated, _, info = _run(env, "5", actions)
+    assert terminated and reward == 0.0
+    assert info["reward_info"]["db_check"]["db_match"] is False
+
+
+def test_vague_final_answer_on_communicate_task_scores_zero(env):
+    task = domain_data("retail").tasks["16"]  # must tell the user the refund total 8276.23
+    actions = _oracle_actions(task)
+    assert "8276.23" in actions[-1]["content"]
+    actions[-1] = {"role": "assistant", "content": "All done, your refund is on its way. ###STOP###"}
+    _, reward, _, _, info = _run(env, "16", actions)
+    assert reward == 0.0
+    assert info["reward_info"]["db_check"]["db_match"] is True
+    assert [c["met"] for c in info["reward_info"]["communicate_checks"]] == [False]
+
+
+def test_final_message_states_communicate_info():
+    task = domain_data("retail").tasks["43"]
+    assert all(fact in final_message(task) for fact in task.evaluation_criteria.communicate_info)
+
+
+def test_snapshot_db_matches_stock_tau2_after_writes():
+    # The copy-on-write DB must end exactly where tau2's own environment does; the hash memo is bypassed.
+    pristine = registry.get_env_constructor("retail")().tools.get_db_hash()
+    for task_id in ("0", "5", "16", "43"):
+        ours, stock = fresh_environment("retail"), registry.get_env_constructor("retail")()
+        for action in domain_data("retail").tasks[task_id].evaluation_criteria.actions:
+            for environment in (ours, stock):
+                environment.make_tool_call(action.name, **action.arguments)
+        assert ours.tools.get_db_hash() == stock.tools.get_db_hash() != pristine
+    assert domain_data("retail").pristine_db.model_dump() == registry.get_env_constructor("retail")().tools.db.model_dump()
+
+
+def test_two_envs_on_the_same_task_share_nothing():
+    first, second = envs.Tau2Env(split="base"), envs.Tau2Env(split="base")
+    first.reset(options={"task_id": "43"})
+    second.reset(options={"task_id": "43"})
+    gold = next(a for a in domain_data("retail").tasks["43"].evaluation_criteria.actions if a.name == "modify_user_address")
+    user_id = gold.arguments["user_id"]
+    obs, *_ = first.step(_call("modify_user_address", {**gold.arguments, "address1": "1 Test St"}))
+    assert "1 Test St" in obs[0]["content"]
+    obs, *_ = second.step(_call("get_user_details", {"user_id": user_id}))
+    assert "Error" not in obs[0]["content"] and "1 Test St" not in obs[0]["content"]
+    assert "1 Test St" not in fresh_environment("retail").tools.db.users[user_id].model_dump_json()
+    assert "1 Test St" not in domain_data("retail").pristine_db.users[user_id].model_dump_json()
+
+
+# ------------------------------------------------------------------------------------------ bad input
+
+
+@pytest.mark.parametrize(
+    "action, fragment",
+    [
+        (_call("get_order_details", '{"order_id": "#W2378156"'), "not valid JSON"),
+        (_call("no_such_tool", {}), "not found"),
+        (_call("get_order_details", {}), "missing 1 required positional argument"),
+        (_call("get_order_details", {"order_id": 2378156}), "Error"),
+        (_call("get_order_details", {"order_id": "#W2378156", "extra": 1}), "unexpected keyword"),
+        ({"role": "assistant", "content": "", "tool_calls": []}, "empty message"),
+        ({"role": "assistant", "content": None}, "empty message"),
+        ({"role": "user", "content": "hi"}, "role must be 'assistant'"),
+        (None, "must be a str"),
+    ],
+)
+def test_bad_actions_become_tool_errors(env, action, fragment):
+    env.reset(options={"task_id": "0"})
+    obs, reward, terminated, truncated, info = env.step(action)
+    assert (reward, terminated, truncated) == (0.0, False, False)
+    assert info["invalid_actions"] == 1
+    assert len(obs) == 1 and obs[0]["role"] == "tool" and fragment in obs[0]["content"]
+    obs, *_ = env.step("Could you tell me your name and zip code?")  # the episode goes on
+    assert obs[0]["role"] == "user" and "Yusuf Rossi" in obs[0]["content"]
+
+
+def test_several_tool_calls_in_one_message_all_run(env):
+    env.reset(options={"task_id": "0"})
+    action = _call("get_order_details", {"order_id": "#W2378156"}, "a")
+    action["tool_calls"] += _call("get_product_details", {"product_id": "1656367028"}, "b")["tool_calls"]
+    obs, _, _, _, info = env.step(action)
+    assert [m["tool_call_id"] for m in obs] == ["a", "b"] and "Error" not in obs[1]["content"]
+    assert (info["tool_calls"], info["invalid_actions"]) == (2, 0)
+
+
+def test_tool_that_never_returns_is_stopped_and_episode_still_grades():
+    env = envs.Tau2Env(split="base", tool_timeout_s=0.5)
+    env.reset(options={"task_id": "24"})  # no gold actions: the oracle's plan is identify + final message
+    start = time.monotonic()
+    obs, _, terminated, _, info = env.step(_call("calculate", {"expression": "9**9**9**9"}))
+    assert time.monotonic() - start < 5
+    assert not terminated and "did not return within 0.5 s" in obs[0]["content"]
+    assert info["invalid_actions"] == 1
+    obs, *_ = env.step(_call("calculate", {"expression": "(2 + 3) * 4"}))
+    assert obs[0]["content"] == "20.0"  # tau2's own formatting, computed in the isolated child
+    _, reward, terminated, _, _ = env.step(final_message(domain_data("retail").tasks["24"]))
+    assert terminated and reward == 1.0  # the timed-out call is not replayed by the grader
+
+
+def test_tool_raising_unexpected_exception(env, monkeypatch):
+    env.reset(options={"task_id": "0"})
+
+    def broken(**kwargs):
+        raise RuntimeError("disk on fire")
+
+    monkeypatch.setattr(env._environment, "make_tool_call", lambda *a, **k: broken())
+    # tau2 turns tool exceptions into "Error: ..." itself; make the failure escape its handling too.
+    monkeypatch.setattr(env._environment, "get_response", lambda call: broken())
+    obs, _, terminated, _, info = env.step(_call("get_user_details", {"user_id": "yusuf_rossi_9620"}))
+    assert not terminated and "RuntimeError: disk on fire" in obs[0]["content"]
+    assert info["invalid_actions"] == 1 and info["tool_errors"] == 1
+
+
+def test_step_after_end_and_before_reset_raise():
+    env = envs.Tau2Env(split="base", max_turns=1)
+    with pytest.raises(ResetNeeded):
+        env.step("hello")
+    env.reset(options={"task_id": "0"})
+    _, reward, terminated, truncated, info = env.step("hello")
+    assert (reward, terminated, truncated, info["termination_reason"]) == (0.0, False, True, "max_turns")
+    with pytest.raises(ResetNeeded, match="reset"):
+        env.step("hello")
+
+
+def test_unknown_task_and_domain_fail_naming_them(env):
+    with pytest.raises(ValueError, match="'no-such-task'"):
+        env.reset(options={"task_id": "no-such-task"})
+    with pytest.raises(ValueError, match="'narnia'"):
+        envs.Tau2Env(domain="narnia").reset()
+    with pytest.raises(ValueError, match="'holdout'"):
+        envs.Tau2Env(split="holdout")
+
+
+# ------------------------------------------------------------------------------------------ user simulators
+
+
+def test_user_stop_and_transfer_end_the_episode(env):
+    env.reset(options={"task_id": "0"})
+    obs, reward, terminated, _, info = env.step("Is there anything else I can help you with?")
+    assert terminated and "###STOP###" in obs[0]["content"] and info["termination_reason"] == "user_stop"
+    assert reward == 0.0  # nothing was exchanged, so the DB does not match the gold one
+    env.reset(options={"task_id": "0"})
+    _, _, terminated, _, info = env.step("I will transfer you to a human agent now.")
+    assert terminated and info["termination_reason"] == "user_transfer"
+
+
+def test_scripted_user_answers_from_known_info():
+    user, task = ScriptedUser(max_turns=3), domain_data("retail").tasks["0"]
+    opener = user.reset(task, np.random.default_rng(0))
+    assert opener.startswith("Hi! I received my order #W2378156")
+    assert user.respond([{"role": "assistant", "content": "x"}] * 2 + [{"role": "assistant", "content": "What is your name?"}]) \
+        == "I am Yusuf Rossi in zip code 19122."
+    assert "Yes" in user.respond([{"role": "assistant", "content": "Do you confirm?"}] * 2)
+    assert "###STOP###" in user.respond([{"role": "assistant", "content": "Tell me more."}] * 2)  # budget spent
+
+
+def test_openai_user_unreachable_endpoint_fails_fast_and_clearly():
+    user = make_user("openai", model="some-model", api_base="http://127.0.0.1:9/v1", max_retries=1,
+                     backoff_s=0.01, timeout_s=5)
+    start = time.monotonic()
+    with pytest.raises(UserSimulatorError, match=r"127\.0\.0\.1:9.*after 2 attempts"):
+        user.reset(domain_data("retail").tasks["0"], np.random.default_rng(0))
+    assert time.monotonic() - start < 30
+
+
+def test_hf_user_with_tiny_local_checkpoint(tmp_path):
+    tiny = pytest.importorskip("modeling_sinkmoe.tiny")
+    path = tiny.build_tiny_checkpoint(tmp_path / "tiny", arch="llama")
+    env = envs.Tau2Env(split="base", user="hf", model=str(path), max_new_tokens=8)
+    obs, _ = env.reset(options={"task_id": "0"})
+    assert obs[1]["role"] == "user" and obs[1]["content"].strip()
+    obs, *_ = env.step("What is your name?")
+    assert obs[0]["role"] == "user" and isinstance(obs[0]["content"], str)
+
+
+def test_make_user_rejects_unknown_kind():
+    with pytest.raises(ValueError, match="'robot'"):
+        make_user("robot")
