@@ -79,11 +79,11 @@ class _Tiles:
 def _cached_plan(mask: SinkFlexMask) -> Plan:
     key = ("blockwise_plan", Q_BLOCK, KV_BLOCK, KV_CHUNK)
     if key not in mask.cache:
-        mask.cache[key] = make_plan(mask)
+        mask.cache[key] = make_plan(mask, *key[1:])
     return mask.cache[key]
 
 
-def make_plan(mask: SinkFlexMask, q_block: int = Q_BLOCK, kv_block: int = KV_BLOCK, kv_chunk: int = KV_CHUNK) -> Plan:
+def make_plan(mask: SinkFlexMask, q_block: int, kv_block: int, kv_chunk: int) -> Plan:
     """Per query block, the runs of key blocks the structure allows, split where full/partial changes and at
     ``kv_chunk`` keys. Key blocks that are padding in every sequence of the batch are dropped."""
     any_vis, all_vis = mask.block_structure(q_block, kv_block)

@@ -120,8 +120,10 @@ def sink_flex_attention_forward(
 
     if kernel == "flex" and not isinstance(mask, torch.Tensor):
         block_mask = mask if isinstance(mask, BlockMask) else flex_cuda.block_mask_for(mask, query.device)
-        flex = _compiled_flex_sink() if query.device.type == "cuda" else _flex_sink
-        out = flex(query, key, value, block_mask, scale, s_aux)
+        if query.device.type == "cuda":
+            out = _compiled_flex_sink()(query, key, value, block_mask, scale, s_aux)
+        else:  # uncompiled CPU flex (a check of this path), only without grad: it refuses inputs that require grad
+            out = _flex_sink(query.detach(), key.detach(), value.detach(), block_mask, scale, s_aux)
     else:
         out, lse = blockwise_attention(query, key, value, mask, scale)
         out = sink_rescale(out, lse, s_aux).to(query.dtype)

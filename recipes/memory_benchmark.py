@@ -1,0 +1,171 @@
+"""Attention-memory benchmark: peak RSS and time of one training step per (backend, sequence length).
+
+Each point runs in a fresh subprocess (so peaks don't leak between points and an OOM kills only that point):
+build the preset model from its config (random init, no hub), make ``[batch, length]`` random token ids, record RSS,
+reset the kernel's peak-RSS counter, run forward + backward with ``labels``, and report peak RSS minus the RSS before
+the step, step time and tokens/s. Results go to ``<out>/memory_benchmark.{csv,json}`` and a markdown table on stdout.
+
+    python recipes/memory_benchmark.py --backends sink_flex eager --lengths 1024 2048 4096
+
+Extend by adding a preset to ``PRESETS`` (a config factory) or a column to ``Point``. CPU only for now: RSS is what
+it measures (a CUDA variant would read ``torch.cuda.max_memory_allocated``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def gpt_oss_cpu():
+    """The fixed CPU config of the sink_flex issue: 4 layers alternating sliding (window 128) / full, GQA 8/2."""
+    from transformers import GptOssConfig
+
+    return GptOssConfig(
+        vocab_size=2048,
+        hidden_size=256,
+        intermediate_size=256,
+        num_hidden_layers=4,
+        num_attention_heads=8,
+        num_key_value_heads=2,
+        head_dim=32,
+        num_local_experts=4,
+        num_experts_per_tok=2,
+        sliding_window=128,
+        layer_types=["sliding_attention", "full_attention"] * 2,
+    )
+
+
+PRESETS = {"gpt_oss_cpu": gpt_oss_cpu}
+
+
+@dataclasses.dataclass
+class Point:
+    preset: str
+    backend: str
+    length: int
+    batch: int
+    status: str = "ok"  # ok | oom | timeout | error: <message>
+    peak_gb: float | None = None  # peak RSS during the step minus RSS before it
+    baseline_gb: float | None = None  # RSS before the step (model, inputs, interpreter)
+    step_s: float | None = None
+    tokens_per_s: float | None = None
+
+
+def _status_kb(field: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise KeyError(field)
+
+
+def _reset_peak_rss() -> bool:
+    """Resets VmHWM to the current RSS (Linux >= 4.0); False where that is not possible."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def run_point(preset: str, backend: str, length: int, batch: int, seed: int) -> Point:
+    """One measurement, in this process (the worker side)."""
+    import torch
+    from transformers import AutoModelForCausalLM
+
+    import modeling_sinkmoe  # noqa: F401  (registers sink_flex)
+
+    torch.manual_seed(seed)
+    model = AutoModelForCausalLM.from_config(PRESETS[preset](), attn_implementation=backend, dtype=torch.float32)
+    model.train()
+    ids = torch.randint(0, model.config.vocab_size, (batch, length))
+    baseline_kb = _status_kb("VmRSS")
+    if not _reset_peak_rss():
+        print("warning: cannot reset VmHWM; peak includes model construction", file=sys.stderr)
+    start = time.perf_counter()
+    loss = model(input_ids=ids, labels=ids).loss
+    loss.backward()
+    step_s = time.perf_counter() - start
+    peak_kb = _status_kb("VmHWM")
+    return Point(
+        preset,
+        backend,
+        length,
+        batch,
+        peak_gb=round((peak_kb - baseline_kb) / 2**20, 3),
+        baseline_gb=round(baseline_kb / 2**20, 3),
+        step_s=round(step_s, 2),
+        tokens_per_s=round(batch * length / step_s, 1),
+    )
+
+
+def spawn_point(preset: str, backend: str, length: int, batch: int, seed: int, timeout: float) -> Point:
+    cmd = [sys.executable, __file__, "--worker", "--presets", preset, "--backends", backend]
+    cmd += ["--lengths", str(length), "--batch", str(batch), "--seed", str(seed)]
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=os.environ.copy())
+    except subprocess.TimeoutExpired:
+        return Point(preset, backend, length, batch, status="timeout")
+    if proc.returncode in (-9, 137):  # SIGKILL, almost always the OOM killer
+        return Point(preset, backend, length, batch, status="oom")
+    if proc.returncode != 0:
+        tail = (proc.stderr.strip().splitlines() or ["?"])[-1]
+        status = "oom" if "memory" in tail.lower() else f"error: {tail[:200]}"
+        return Point(preset, backend, length, batch, status=status)
+    return Point(**json.loads(proc.stdout.strip().splitlines()[-1]))
+
+
+def markdown(points: list[Point]) -> str:
+    lines = ["| preset | backend | tokens | peak - before (GB) | step (s) | tokens/s | status |", "|---|---|---|---|---|---|---|"]
+    for p in points:
+        cells = [p.preset, p.backend, p.length * p.batch, p.peak_gb, p.step_s, p.tokens_per_s, p.status]
+        lines.append("| " + " | ".join("-" if c is None else str(c) for c in cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> list[Point]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--presets", nargs="+", default=["gpt_oss_cpu"], choices=sorted(PRESETS))
+    parser.add_argument("--backends", nargs="+", default=["sink_flex", "eager"])
+    parser.add_argument("--lengths", nargs="+", type=int, default=[1024, 2048, 4096])
+    parser.add_argument("--batch", type=int, default=1)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per point")
+    parser.add_argument("--out", type=Path, default=Path("outputs/memory_benchmark"))
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+
+    if args.worker:
+        point = run_point(args.presets[0], args.backends[0], args.lengths[0], args.batch, args.seed)
+        print(json.dumps(dataclasses.asdict(point)))
+        return [point]
+
+    points = []
+    for preset in args.presets:
+        for backend in args.backends:
+            for length in args.lengths:
+                point = spawn_point(preset, backend, length, args.batch, args.seed, args.timeout)
+                print(json.dumps(dataclasses.asdict(point)), flush=True)
+                points.append(point)
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = [dataclasses.asdict(p) for p in points]
+    (args.out / "memory_benchmark.json").write_text(json.dumps(rows, indent=2))
+    with open(args.out / "memory_benchmark.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else [f.name for f in dataclasses.fields(Point)])
+        writer.writeheader()
+        writer.writerows(rows)
+    print(markdown(points))
+    return points
+
+
+if __name__ == "__main__":
+    main()

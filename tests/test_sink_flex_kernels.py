@@ -1,0 +1,234 @@
+"""sink_flex kernels against the dense fp64 oracle: blockwise (forward + backward), uncompiled flex on CPU (no_grad),
+bf16 accuracy against eager-bf16, fully masked rows, dense/BlockMask inputs and bad input."""
+
+import pytest
+import torch
+from sink_reference import reference_attention, reference_visible
+from transformers.models.gpt_oss.modeling_gpt_oss import eager_attention_forward as gpt_oss_eager
+
+from modeling_sinkmoe import blockwise, flex_cuda
+from modeling_sinkmoe.masks import SinkFlexMask
+from modeling_sinkmoe.sink_flex import sink_flex_attention_forward, sink_rescale
+
+D = 16
+
+
+class _Module(torch.nn.Module):
+    """Just what attention functions read from a layer."""
+
+    def __init__(self, heads, kv_heads, sinks=None, **config):
+        super().__init__()
+        self.num_key_value_groups = heads // kv_heads
+        self.sinks = sinks
+        self.config = type("Config", (), config)()
+
+
+def _inputs(b, h, hkv, sq, skv, seed=0, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+    q = torch.randn(b, h, sq, D, generator=g).to(dtype).requires_grad_()
+    k = torch.randn(b, hkv, skv, D, generator=g).to(dtype).requires_grad_()
+    v = torch.randn(b, hkv, skv, D, generator=g).to(dtype).requires_grad_()
+    sinks = torch.randn(h, generator=g).requires_grad_()
+    return q, k, v, sinks
+
+
+def _padding(b, kv_len, left):
+    pad = torch.ones(b, kv_len, dtype=torch.bool)
+    if left and b > 1:
+        pad[1, :left] = False
+    return pad
+
+
+# (batch, heads, kv_heads, q_len, kv_len, window, prefix, left_pad)
+CASES = [
+    (1, 4, 4, 300, 300, None, 0, 0),  # full, MHA, 300 = not a multiple of any block
+    (2, 4, 2, 300, 300, 37, 0, 0),  # sliding, GQA, batch 2
+    (2, 8, 2, 300, 300, 37, 5, 23),  # sliding + prefix + left padding
+    (2, 4, 1, 129, 129, None, 0, 70),  # full, MQA, padding spanning block boundaries
+    (2, 4, 2, 3, 300, 37, 0, 23),  # decode-like: 3 queries at the end of 300 keys
+    (1, 4, 2, 1, 513, None, 0, 0),  # one query, full
+]
+
+
+def _mask_for(b, sq, skv, window, prefix, pad):
+    q_offset = skv - sq
+    padding = None if pad is None or bool(pad.all()) else pad
+    return SinkFlexMask(b, sq, skv, q_offset, 0, window, prefix, padding, None), reference_visible(
+        sq, skv, q_offset, 0, window, prefix, pad
+    )
+
+
+def _valid_rows(visible):
+    return visible.any(-1, keepdim=True)
+
+
+@pytest.mark.parametrize("small_blocks", [False, True], ids=["default-blocks", "small-blocks"])
+@pytest.mark.parametrize("with_sinks", [True, False], ids=["sinks", "no-sinks"])
+@pytest.mark.parametrize("case", CASES, ids=[f"case{i}" for i in range(len(CASES))])
+def test_blockwise_matches_reference_fp32(case, with_sinks, small_blocks, monkeypatch):
+    if small_blocks:  # many query blocks, several key chunks per row: exercises the online softmax rescaling
+        monkeypatch.setattr(blockwise, "Q_BLOCK", 32)
+        monkeypatch.setattr(blockwise, "KV_BLOCK", 16)
+        monkeypatch.setattr(blockwise, "KV_CHUNK", 48)
+    b, h, hkv, sq, skv, window, prefix, left = case
+    q, k, v, sinks = _inputs(b, h, hkv, sq, skv)
+    sinks = sinks if with_sinks else None
+    mask, visible = _mask_for(b, sq, skv, window, prefix, _padding(b, skv, left))
+    out, lse = blockwise.blockwise_attention(q, k, v, mask, D**-0.5)
+    out = sink_rescale(out, lse, sinks)
+    ref = reference_attention(q, k, v, visible, sinks)
+    rows = _valid_rows(visible)
+    torch.testing.assert_close(out.double() * rows, ref * rows, atol=1e-5, rtol=0)
+
+    grad = torch.randn(ref.shape, generator=torch.Generator().manual_seed(1), dtype=ref.dtype)
+    params = [t for t in (q, k, v, sinks) if t is not None]
+    want = torch.autograd.grad((ref * grad * rows).sum(), params)
+    got = torch.autograd.grad((out * grad * rows).sum(), params)
+    for name, g_got, g_want in zip("qkvs", got, want, strict=False):
+        assert (g_got.double() - g_want).abs().max() <= 1e-5, (name, (g_got.double() - g_want).abs().max().item())
+
+
+@pytest.mark.parametrize("case", CASES[:4], ids=[f"case{i}" for i in range(4)])
+def test_flex_kernel_uncompiled_cpu_matches_reference(case):
+    """The CUDA kernel's code (analytic BlockMask + flex + sink rescale), run uncompiled on CPU under no_grad."""
+    b, h, hkv, sq, skv, window, prefix, left = case
+    q, k, v, sinks = _inputs(b, h, hkv, sq, skv)
+    mask, visible = _mask_for(b, sq, skv, window, prefix, _padding(b, skv, left))
+    with torch.no_grad():
+        block_mask = flex_cuda.build_block_mask(mask, "cpu")
+        out, lse = flex_cuda.flex_attention_lse(q.detach(), k.detach(), v.detach(), block_mask, D**-0.5)
+        out = sink_rescale(out, lse, sinks)
+    rows = _valid_rows(visible)
+    torch.testing.assert_close(out.double() * rows, reference_attention(q, k, v, visible, sinks) * rows, atol=1e-5, rtol=0)
+
+
+def test_flex_kernel_unrecognized_mask_function_evaluates_it():
+    """An and-overlay we do not recognize (here: packed documents) must still be applied exactly, on every tile."""
+    b, h, hkv, s = 1, 4, 2, 260
+    q, k, v, sinks = _inputs(b, h, hkv, s, s)
+    doc = (torch.arange(s) >= 150).long()[None]  # two packed documents
+
+    def same_doc(bi, hi, qi, ki):
+        return doc[bi, qi] == doc[bi, ki]
+
+    mask = SinkFlexMask(b, s, s, 0, 0, None, 0, None, same_doc)
+    visible = reference_visible(s, s) & (doc[:, None, :, None] == doc[:, None, None, :])
+    ref = reference_attention(q, k, v, visible, sinks)
+    with torch.no_grad():
+        block_mask = flex_cuda.build_block_mask(mask, "cpu")
+        out_flex = sink_rescale(*flex_cuda.flex_attention_lse(q.detach(), k.detach(), v.detach(), block_mask, D**-0.5), sinks)
+        out_bw = sink_rescale(*blockwise.blockwise_attention(q, k, v, mask, D**-0.5), sinks)
+    torch.testing.assert_close(out_flex.double(), ref, atol=1e-5, rtol=0)
+    torch.testing.assert_close(out_bw.double(), ref, atol=1e-5, rtol=0)
+
+
+def test_bf16_error_no_worse_than_eager_bf16():
+    """sink_flex-bf16 vs fp64 reference must be at most 1.0x eager-bf16's own error (it keeps tiles and LSE fp32)."""
+    b, h, hkv, s, window = 2, 8, 2, 300, 37
+    q, k, v, sinks = _inputs(b, h, hkv, s, s, seed=3, dtype=torch.bfloat16)
+    sinks = sinks.detach().to(torch.bfloat16)
+    pad = _padding(b, s, 11)
+    visible = reference_visible(s, s, window=window, padding=pad)
+    ref = reference_attention(q, k, v, visible, sinks)
+    rows = _valid_rows(visible).transpose(1, 2)  # [B, S, 1, 1]
+    ref = ref.transpose(1, 2)
+
+    additive = torch.zeros(visible.shape, dtype=torch.bfloat16).masked_fill(~visible, torch.finfo(torch.bfloat16).min)
+    module = _Module(h, hkv, sinks)
+    with torch.no_grad():
+        eager, _ = gpt_oss_eager(module, q, k, v, additive, scaling=D**-0.5)
+        mask = SinkFlexMask(b, s, s, 0, 0, window, 0, pad, None)
+        ours, _ = sink_flex_attention_forward(module, q, k, v, mask, scaling=D**-0.5, s_aux=sinks)
+    err_eager = ((eager.double() - ref) * rows).abs().max()
+    err_ours = ((ours.double() - ref) * rows).abs().max()
+    assert ours.dtype == torch.bfloat16
+    assert err_ours <= 1.0 * err_eager, (err_ours, err_eager)
+
+
+def test_fully_masked_rows_give_zeros_and_finite_grads():
+    b, h, hkv, s = 2, 4, 2, 40
+    q, k, v, sinks = _inputs(b, h, hkv, s, s)
+    pad = _padding(b, s, 10)  # queries 0..9 of sequence 1 see only padding
+    mask = SinkFlexMask(b, s, s, 0, 0, None, 0, pad, None)
+    for with_sinks in (sinks, None):
+        out, lse = blockwise.blockwise_attention(q, k, v, mask, D**-0.5)
+        out = sink_rescale(out, lse, with_sinks)
+        assert torch.isfinite(out).all()
+        assert (out[1, :, :10] == 0).all()
+        grads = torch.autograd.grad(out.square().sum(), [q, k, v])
+        assert all(torch.isfinite(g).all() for g in grads)
+
+
+@pytest.mark.parametrize("kind", ["float", "bool"])
+def test_dense_tensor_mask_fallback(kind):
+    b, h, hkv, s = 2, 4, 2, 70
+    q, k, v, sinks = _inputs(b, h, hkv, s, s)
+    visible = reference_visible(s, s, window=9, padding=_padding(b, s, 5))
+    dense = visible if kind == "bool" else torch.zeros(visible.shape).masked_fill(~visible, torch.finfo(torch.float32).min)
+    out, _ = sink_flex_attention_forward(_Module(h, hkv), q, k, v, dense, s_aux=sinks)
+    rows = _valid_rows(visible).transpose(1, 2)
+    ref = reference_attention(q, k, v, visible, sinks).transpose(1, 2)
+    torch.testing.assert_close(out.double() * rows, ref * rows, atol=1e-5, rtol=0)
+
+
+def test_block_mask_input_on_blockwise_kernel():
+    b, h, hkv, s = 2, 4, 2, 200
+    q, k, v, sinks = _inputs(b, h, hkv, s, s)
+    mask, visible = _mask_for(b, s, s, 21, 3, _padding(b, s, 9))
+    block_mask = flex_cuda.build_block_mask(mask, "cpu")
+    out, _ = sink_flex_attention_forward(_Module(h, hkv), q, k, v, block_mask, s_aux=sinks)
+    rows = _valid_rows(visible).transpose(1, 2)
+    ref = reference_attention(q, k, v, visible, sinks).transpose(1, 2)
+    torch.testing.assert_close(out.double() * rows, ref * rows, atol=1e-5, rtol=0)
+
+
+def test_no_mask_means_causal_aligned_to_the_end():
+    q, k, v, sinks = _inputs(1, 4, 2, 5, 50)
+    out, _ = sink_flex_attention_forward(_Module(4, 2), q, k, v, None, s_aux=sinks, sliding_window=7)
+    ref = reference_attention(q, k, v, reference_visible(5, 50, q_offset=45, window=7), sinks).transpose(1, 2)
+    torch.testing.assert_close(out.double(), ref, atol=1e-5, rtol=0)
+
+
+def test_kernel_override_flex_on_cpu(monkeypatch):
+    q, k, v, sinks = _inputs(2, 4, 2, 140, 140)
+    mask, visible = _mask_for(2, 140, 140, 30, 2, _padding(2, 140, 7))
+    rows = _valid_rows(visible).transpose(1, 2)
+    ref = reference_attention(q, k, v, visible, sinks).transpose(1, 2)
+    monkeypatch.setenv("SINK_FLEX_KERNEL", "flex")
+    calls = []
+    monkeypatch.setattr(flex_cuda, "flex_attention", _spy(flex_cuda.flex_attention, calls))
+    with torch.no_grad():
+        out, _ = sink_flex_attention_forward(_Module(4, 2), q, k, v, mask, s_aux=sinks)
+    assert len(calls) == 1
+    assert calls[0][1].shape[1] == 2 and calls[0][2]["enable_gqa"]  # GQA without repeating K/V
+    torch.testing.assert_close(out.double() * rows, ref * rows, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="no backward on CPU"):
+        sink_flex_attention_forward(_Module(4, 2), q, k, v, mask, s_aux=sinks)
+    monkeypatch.setenv("SINK_FLEX_KERNEL", "triton")
+    with pytest.raises(ValueError, match="unknown kernel 'triton'"):
+        sink_flex_attention_forward(_Module(4, 2), q, k, v, mask, s_aux=sinks)
+
+
+def _spy(fn, calls):
+    def wrapper(*args, **kwargs):
+        calls.append((args[0], args[1], kwargs))
+        return fn(*args, **kwargs)
+
+    return wrapper
+
+
+def test_bad_input_errors():
+    q, k, v, sinks = _inputs(1, 4, 2, 8, 8)
+    module = _Module(4, 2)
+    with pytest.raises(ValueError, match="dropout"):
+        sink_flex_attention_forward(module, q, k, v, None, dropout=0.1)
+    with pytest.raises(ValueError, match="head_dim mismatch"):
+        sink_flex_attention_forward(module, q, k[..., :8], v, None)
+    with pytest.raises(TypeError, match="attention_mask must be"):
+        sink_flex_attention_forward(module, q, k, v, [[1, 1]])
+    with pytest.raises(ValueError, match="unsupported device meta"):
+        sink_flex_attention_forward(module, q.to("meta"), k.to("meta"), v.to("meta"), None)
+    with pytest.raises(ValueError, match="one sink logit per query head"):
+        sink_flex_attention_forward(module, q, k, v, None, s_aux=sinks[:2])
+    with pytest.raises(ValueError, match="incompatible shapes"):
+        sink_flex_attention_forward(module, q[:, :3], k, v, None)
