@@ -23,7 +23,9 @@ IDENTIFY = "Before I can help, could you please tell me your name and zip code, 
 class OracleAgent:
     """``act(observation, info) -> action`` following the gold actions of ``task``."""
 
-    def __init__(self, task: Task, domain: str = "retail"):
+    def __init__(self, task: Task, domain: str | None = None):
+        # Structured tau2 scenarios name their domain; free-text ones (mock) need ``domain`` passed.
+        domain = domain or getattr(task.user_scenario.instructions, "domain", None) or "retail"
         self.task = task
         self._plan = _plan(task, domain_data(domain).tool_types)
         self._step = 0

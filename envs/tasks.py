@@ -12,6 +12,7 @@ import contextlib
 import copy
 import functools
 import json
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
@@ -26,6 +27,7 @@ from tau2.registry import registry
 DOMAINS = ("retail", "airline", "mock")
 GRADING_DOMAIN_PREFIX = "sinkflex_"
 _HASH_CACHE_SIZE = 8192
+_HASH_CACHE_LOCK = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -191,12 +193,15 @@ class SnapshotEnvironment(Environment):
             return super().get_db_hash()
         key = (self.domain_name, tuple(self._writes))
         cache = SnapshotEnvironment._hash_cache
-        if key in cache:
-            cache.move_to_end(key)
-            return cache[key]
-        cache[key] = value = super().get_db_hash()
-        if len(cache) > _HASH_CACHE_SIZE:
-            cache.popitem(last=False)
+        with _HASH_CACHE_LOCK:  # rollout workers may grade in threads
+            if key in cache:
+                cache.move_to_end(key)
+                return cache[key]
+        value = super().get_db_hash()
+        with _HASH_CACHE_LOCK:
+            cache[key] = value
+            if len(cache) > _HASH_CACHE_SIZE:
+                cache.popitem(last=False)
         return value
 
     @contextlib.contextmanager

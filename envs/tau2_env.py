@@ -8,7 +8,7 @@ or support tasks that need user-side tools (telecom) or start mid-conversation.
 
 from __future__ import annotations
 
-import copy
+import json
 import time
 import uuid
 from typing import Any
@@ -65,6 +65,7 @@ class Tau2Env(gym.Env):
         self._data = domain_data(domain)
         self._task_ids = split_ids(domain, split)
         self._grading_domain = grading_domain(domain)
+        self._tools_json = json.dumps(list(self._data.tool_schemas))
         self.user = user if isinstance(user, UserSimulator) else make_user(user, **user_kwargs)
         self.observation_space = ChatMessages()
         self.action_space = AssistantAction()
@@ -121,7 +122,7 @@ class Tau2Env(gym.Env):
         if STOP in content:
             return [], "agent_stop"
         self._dialogue.append({"role": "assistant", "content": content})
-        reply = self.user.respond(copy.deepcopy(self._dialogue)).strip() or "..."
+        reply = self.user.respond([dict(m) for m in self._dialogue]).strip() or "..."
         self._dialogue.append({"role": "user", "content": reply})
         self._trajectory.append(UserMessage(role="user", content=reply))
         reason = next((name for token, name in _USER_TOKENS if token in reply), None)
@@ -188,4 +189,5 @@ class Tau2Env(gym.Env):
         return result.model_dump(mode="json")
 
     def _info(self) -> dict:
-        return {"task_id": self.task.id, "tools": copy.deepcopy(list(self._data.tool_schemas)), **self._counts}
+        # A new copy per call (callers keep infos); parsing cached JSON is ~5x faster than deepcopy here.
+        return {"task_id": self.task.id, "tools": json.loads(self._tools_json), **self._counts}

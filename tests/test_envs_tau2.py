@@ -43,9 +43,13 @@ def _run(env, task_id, actions):
     raise AssertionError("episode did not end")
 
 
-def _oracle_actions(task):
-    agent = OracleAgent(task)
+def _oracle_actions_for(task, domain):
+    agent = OracleAgent(task, domain)
     return [agent.act() for _ in range(len(agent))]
+
+
+def _oracle_actions(task):
+    return _oracle_actions_for(task, "retail")
 
 
 # ------------------------------------------------------------------------------------------ data and protocol
@@ -109,6 +113,16 @@ def test_oracle_scores_one_on_every_attainable_retail_task(env):
     assert set(failures) == set(UNATTAINABLE_RETAIL), failures
 
 
+@pytest.mark.parametrize("domain", ["mock", pytest.param("airline", marks=pytest.mark.slow)])
+def test_oracle_scores_one_on_other_domains(domain):
+    env = envs.Tau2Env(domain=domain, split="base", max_turns=60)
+    rewards = {}
+    for task_id in load_tasks(domain, "base")["task_id"]:
+        task = domain_data(domain).tasks[task_id]
+        rewards[task_id] = _run(env, task_id, _oracle_actions_for(task, domain))[1]
+    assert rewards and all(r == 1.0 for r in rewards.values()), rewards
+
+
 def test_wrong_write_scores_zero(env):
     task = domain_data("retail").tasks["5"]  # gold: return water bottle 8538875209 to paypal_7644869
     actions = _oracle_actions(task)
@@ -136,16 +150,24 @@ def test_final_message_states_communicate_info():
     assert all(fact in final_message(task) for fact in task.evaluation_criteria.communicate_info)
 
 
-def test_snapshot_db_matches_stock_tau2_after_writes():
+def _outcome(environment, action):
+    try:
+        return environment.make_tool_call(action.name, **action.arguments)
+    except Exception as exc:  # a few gold actions fail by design; both environments must fail alike
+        return f"{type(exc).__name__}: {exc}"
+
+
+@pytest.mark.parametrize("domain, task_ids", [("retail", ("0", "5", "16", "43")), ("airline", ("14", "17", "23"))])
+def test_snapshot_db_matches_stock_tau2_after_writes(domain, task_ids):
     # The copy-on-write DB must end exactly where tau2's own environment does; the hash memo is bypassed.
-    pristine = registry.get_env_constructor("retail")().tools.get_db_hash()
-    for task_id in ("0", "5", "16", "43"):
-        ours, stock = fresh_environment("retail"), registry.get_env_constructor("retail")()
-        for action in domain_data("retail").tasks[task_id].evaluation_criteria.actions:
-            for environment in (ours, stock):
-                environment.make_tool_call(action.name, **action.arguments)
+    stock_constructor = registry.get_env_constructor(domain)
+    pristine = stock_constructor().tools.get_db_hash()
+    for task_id in task_ids:
+        ours, stock = fresh_environment(domain), stock_constructor()
+        for action in domain_data(domain).tasks[task_id].evaluation_criteria.actions:
+            assert str(_outcome(ours, action)) == str(_outcome(stock, action))
         assert ours.tools.get_db_hash() == stock.tools.get_db_hash() != pristine
-    assert domain_data("retail").pristine_db.model_dump() == registry.get_env_constructor("retail")().tools.db.model_dump()
+    assert domain_data(domain).pristine_db.model_dump() == stock_constructor().tools.db.model_dump()
 
 
 def test_two_envs_on_the_same_task_share_nothing():
@@ -160,6 +182,9 @@ def test_two_envs_on_the_same_task_share_nothing():
     assert "Error" not in obs[0]["content"] and "1 Test St" not in obs[0]["content"]
     assert "1 Test St" not in fresh_environment("retail").tools.db.users[user_id].model_dump_json()
     assert "1 Test St" not in domain_data("retail").pristine_db.users[user_id].model_dump_json()
+    first.reset(options={"task_id": "43"})  # nor does one episode leak into the next one of the same env
+    obs, *_ = first.step(_call("get_user_details", {"user_id": user_id}))
+    assert "1 Test St" not in obs[0]["content"]
 
 
 # ------------------------------------------------------------------------------------------ bad input
@@ -171,7 +196,7 @@ def test_two_envs_on_the_same_task_share_nothing():
         (_call("get_order_details", '{"order_id": "#W2378156"'), "not valid JSON"),
         (_call("no_such_tool", {}), "not found"),
         (_call("get_order_details", {}), "missing 1 required positional argument"),
-        (_call("get_order_details", {"order_id": 2378156}), "Error"),
+        (_call("get_order_details", {"order_id": 2378156}), "Error: Order not found"),
         (_call("get_order_details", {"order_id": "#W2378156", "extra": 1}), "unexpected keyword"),
         ({"role": "assistant", "content": "", "tool_calls": []}, "empty message"),
         ({"role": "assistant", "content": None}, "empty message"),
