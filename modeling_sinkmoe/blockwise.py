@@ -53,7 +53,9 @@ class _Tiles:
             self.mask = None
         else:  # dense [B|1, 1, q, kv] tensor: no sparsity, the tensor is the mask
             if mask.dim() != 4 or mask.shape[1] != 1:
-                raise ValueError(f"sink_flex: a dense attention mask must be [batch, 1, q, kv], got {tuple(mask.shape)}")
+                raise ValueError(
+                    f"sink_flex: a dense attention mask must be [batch, 1, q, kv], got {tuple(mask.shape)}"
+                )
             chunks = [(k, min(k + KV_CHUNK, kv_len), False) for k in range(0, kv_len, KV_CHUNK)]
             self.plan = [(q, min(q + Q_BLOCK, q_len), chunks) for q in range(0, q_len, Q_BLOCK)]
 
@@ -114,7 +116,7 @@ def _plan(any_vis, all_vis, q_block, kv_block, q_len, kv_len, kv_chunk) -> Plan:
 
 
 def _forward(q, k, v, tiles: _Tiles, groups: int):
-    """q: [B, Hkv, S*G, D] pre-scaled fp32, k/v: [B, Hkv, Skv, D] fp32. Returns out [B, Hkv, S*G, Dv], lse [B, Hkv, S*G]."""
+    """q [B, Hkv, S*G, D] pre-scaled fp32, k/v [B, Hkv, Skv, D] fp32 -> out [B, Hkv, S*G, Dv], lse [B, Hkv, S*G]."""
     out = q.new_zeros(*q.shape[:-1], v.shape[-1])
     lse = q.new_full(q.shape[:-1], float("-inf"))
     for q0, q1, chunks in tiles.plan:

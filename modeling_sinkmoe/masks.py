@@ -178,7 +178,9 @@ class SinkFlexMask:
         return self.extra is None
 
     def _mods(self, structure: bool, kv_multiple: int = 1) -> list[MaskMod]:
-        mods = [offset_mask(structure_mask(self.window, self.prefix), self.q_offset, self.kv_offset)] if structure else []
+        mods = (
+            [offset_mask(structure_mask(self.window, self.prefix), self.q_offset, self.kv_offset)] if structure else []
+        )
         if self.padding is not None:
             # kernels may evaluate the mask on the ragged tail of the last key block: keep the index in range
             tail = -self.kv_len % kv_multiple

@@ -61,7 +61,9 @@ def _select_kernel(module: torch.nn.Module, query: torch.Tensor, needs_grad: boo
     config = getattr(module, "config", None)
     choice = os.environ.get(KERNEL_ENV) or getattr(config, "sink_flex_kernel", None) or "auto"
     if choice not in KERNELS:
-        raise ValueError(f"sink_flex: unknown kernel {choice!r} from {KERNEL_ENV} / config.sink_flex_kernel, use {KERNELS}")
+        raise ValueError(
+            f"sink_flex: unknown kernel {choice!r} from {KERNEL_ENV} / config.sink_flex_kernel, use {KERNELS}"
+        )
     if choice == "auto":
         decoding = query.shape[2] <= DECODE_MAX_QUERIES and not needs_grad
         return "flex" if device == "cuda" and not decoding else "blockwise"
@@ -107,15 +109,14 @@ def sink_flex_attention_forward(
         raise ValueError(f"sink_flex: head_dim mismatch, query has {query.shape[-1]} and key has {key.shape[-1]}")
     if query.shape[1] % key.shape[1] or key.shape[1] != value.shape[1] or key.shape[2] != value.shape[2]:
         raise ValueError(
-            f"sink_flex: incompatible shapes query {tuple(query.shape)}, key {tuple(key.shape)}, value {tuple(value.shape)}"
+            f"sink_flex: incompatible shapes query {tuple(query.shape)}, key {tuple(key.shape)}, "
+            f"value {tuple(value.shape)}"
         )
     if s_aux is not None and s_aux.shape != (query.shape[1],):
         raise ValueError(f"sink_flex: s_aux must have one sink logit per query head, got shape {tuple(s_aux.shape)}")
     scale = query.shape[-1] ** -0.5 if scaling is None else scaling
     mask = _as_mask(attention_mask, module, query, key, sliding_window)
-    needs_grad = torch.is_grad_enabled() and any(
-        t is not None and t.requires_grad for t in (query, key, value, s_aux)
-    )
+    needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (query, key, value, s_aux))
     kernel = _select_kernel(module, query, needs_grad)
 
     if kernel == "flex" and not isinstance(mask, torch.Tensor):

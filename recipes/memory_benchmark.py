@@ -125,7 +125,10 @@ def spawn_point(preset: str, backend: str, length: int, batch: int, seed: int, t
 
 
 def markdown(points: list[Point]) -> str:
-    lines = ["| preset | backend | tokens | peak - before (GB) | step (s) | tokens/s | status |", "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| preset | backend | tokens | peak - before (GB) | step (s) | tokens/s | status |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for p in points:
         cells = [p.preset, p.backend, p.length * p.batch, p.peak_gb, p.step_s, p.tokens_per_s, p.status]
         lines.append("| " + " | ".join("-" if c is None else str(c) for c in cells) + " |")

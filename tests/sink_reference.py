@@ -1,4 +1,4 @@
-"""Independent dense fp64 oracle for sink attention (like gpt-oss's reference ``sdpa``), shared by the sink_flex tests."""
+"""Independent dense fp64 oracle for sink attention (like gpt-oss's reference ``sdpa``), shared by sink_flex tests."""
 
 import torch
 

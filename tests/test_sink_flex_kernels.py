@@ -10,6 +10,9 @@ from modeling_sinkmoe import blockwise, flex_cuda
 from modeling_sinkmoe.masks import SinkFlexMask
 from modeling_sinkmoe.sink_flex import sink_flex_attention_forward, sink_rescale
 
+pytestmark = pytest.mark.filterwarnings("ignore:flex_attention called without torch.compile")
+
+
 D = 16
 
 
@@ -99,7 +102,9 @@ def test_flex_kernel_uncompiled_cpu_matches_reference(case):
         out, lse = flex_cuda.flex_attention_lse(q.detach(), k.detach(), v.detach(), block_mask, D**-0.5)
         out = sink_rescale(out, lse, sinks)
     rows = _valid_rows(visible)
-    torch.testing.assert_close(out.double() * rows, reference_attention(q, k, v, visible, sinks) * rows, atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        out.double() * rows, reference_attention(q, k, v, visible, sinks) * rows, atol=1e-5, rtol=0
+    )
 
 
 def test_flex_kernel_unrecognized_mask_function_evaluates_it():
@@ -116,7 +121,9 @@ def test_flex_kernel_unrecognized_mask_function_evaluates_it():
     ref = reference_attention(q, k, v, visible, sinks)
     with torch.no_grad():
         block_mask = flex_cuda.build_block_mask(mask, "cpu")
-        out_flex = sink_rescale(*flex_cuda.flex_attention_lse(q.detach(), k.detach(), v.detach(), block_mask, D**-0.5), sinks)
+        out_flex = sink_rescale(
+            *flex_cuda.flex_attention_lse(q.detach(), k.detach(), v.detach(), block_mask, D**-0.5), sinks
+        )
         out_bw = sink_rescale(*blockwise.blockwise_attention(q, k, v, mask, D**-0.5), sinks)
     torch.testing.assert_close(out_flex.double(), ref, atol=1e-5, rtol=0)
     torch.testing.assert_close(out_bw.double(), ref, atol=1e-5, rtol=0)
@@ -164,7 +171,9 @@ def test_dense_tensor_mask_fallback(kind):
     b, h, hkv, s = 2, 4, 2, 70
     q, k, v, sinks = _inputs(b, h, hkv, s, s)
     visible = reference_visible(s, s, window=9, padding=_padding(b, s, 5))
-    dense = visible if kind == "bool" else torch.zeros(visible.shape).masked_fill(~visible, torch.finfo(torch.float32).min)
+    dense = (
+        visible if kind == "bool" else torch.zeros(visible.shape).masked_fill(~visible, torch.finfo(torch.float32).min)
+    )
     out, _ = sink_flex_attention_forward(_Module(h, hkv), q, k, v, dense, s_aux=sinks)
     rows = _valid_rows(visible).transpose(1, 2)
     ref = reference_attention(q, k, v, visible, sinks).transpose(1, 2)

@@ -1,0 +1,211 @@
+"""Mask semantics of sink_flex on CPU: mask_mod closures, transformers-pattern recognition, the analytic block
+structure, BlockMask construction/caching, the blockwise plan's sparsity, and the registered mask function."""
+
+import itertools
+
+import pytest
+import torch
+from sink_reference import reference_visible
+from torch.nn.attention.flex_attention import _ordered_to_dense
+from transformers import GptOssConfig, masking_utils
+from transformers.masking_utils import create_causal_mask, create_sliding_window_causal_mask
+
+import modeling_sinkmoe  # noqa: F401  (registers sink_flex)
+from modeling_sinkmoe import blockwise, flex_cuda
+from modeling_sinkmoe.masks import (
+    SinkFlexMask,
+    block_structure,
+    recognize_mask_function,
+    structure_mask,
+    visible_prefix_overlay,
+)
+from modeling_sinkmoe.sink_flex import sink_flex_mask
+
+
+def _grid(q_len, kv_len, b=1):
+    return (
+        torch.arange(b)[:, None, None],
+        torch.zeros((), dtype=torch.long),
+        torch.arange(q_len)[None, :, None],
+        torch.arange(kv_len)[None, None, :],
+    )
+
+
+def _evaluate(mask_mod, q_len, kv_len, b=1):
+    return torch.broadcast_to(mask_mod(*_grid(q_len, kv_len, b)), (b, q_len, kv_len))
+
+
+@pytest.mark.parametrize("window,prefix", [(None, 0), (5, 0), (5, 3), (1, 0), (64, 10)])
+def test_structure_mask_matches_eager_convention(window, prefix):
+    got = _evaluate(structure_mask(window, prefix), 40, 40)
+    assert torch.equal(got, reference_visible(40, 40, window=window, prefix=prefix)[:, 0])
+    if window is not None and prefix == 0:  # transformers' own sliding causal mask function, same indices
+        hf = masking_utils.sliding_window_causal_mask_function(window)
+        assert torch.equal(got, _evaluate(hf, 40, 40))
+
+
+def test_sink_flex_mask_mod_offsets_and_padding():
+    pad = torch.ones(2, 30, dtype=torch.bool)
+    pad[1, :7] = False
+    mask = SinkFlexMask(2, 4, 30, 26, 0, 9, 2, pad, None)
+    assert torch.equal(_evaluate(mask.mask_mod, 4, 30, b=2), reference_visible(4, 30, 26, 0, 9, 2, pad)[:, 0])
+    # offsets on both sides (a sliding cache whose first kept key is absolute position 10)
+    mask = SinkFlexMask(1, 3, 12, 19, 10, 8, 0, None, None)
+    assert torch.equal(_evaluate(mask.mask_mod, 3, 12), reference_visible(3, 12, 19, 10, 8)[:, 0])
+
+
+def test_recognize_mask_function():
+    assert recognize_mask_function(masking_utils.causal_mask_function) == (None, 0)
+    sliding = masking_utils.sliding_window_causal_mask_function(7)
+    assert recognize_mask_function(sliding) == (7, 0)
+    assert recognize_mask_function(masking_utils.or_masks(sliding, visible_prefix_overlay(3))) == (7, 3)
+    # anything else is not analytic: the exact function will be evaluated on every tile
+    assert recognize_mask_function(masking_utils.or_masks(sliding, lambda b, h, q, kv: kv < 3)) is None
+    assert recognize_mask_function(masking_utils.and_masks(sliding, lambda b, h, q, kv: kv >= 0)) is None
+    assert recognize_mask_function(masking_utils.bidirectional_mask_function) is None
+    assert recognize_mask_function(lambda b, h, q, kv: kv <= q) is None
+
+
+PARAMS = list(
+    itertools.product(
+        [(37, 37, 0, 0), (1, 50, 49, 0), (5, 20, 40, 25), (64, 64, 0, 0)],  # q_len, kv_len, q_offset, kv_offset
+        [None, 1, 6, 17],  # window
+        [0, 4],  # prefix
+        [(8, 8), (16, 4), (5, 7)],  # q_block, kv_block
+    )
+)
+
+
+@pytest.mark.parametrize("shape,window,prefix,blocks", PARAMS)
+def test_block_structure_is_exact_superset_and_full_subset(shape, window, prefix, blocks):
+    q_len, kv_len, q_off, kv_off = shape
+    bq, bk = blocks
+    dense = reference_visible(q_len, kv_len, q_off, kv_off, window, prefix)[0, 0]
+    any_vis, all_vis = block_structure(q_len, kv_len, q_off, kv_off, window, prefix, bq, bk)
+    for i, j in itertools.product(range(any_vis.shape[0]), range(any_vis.shape[1])):
+        tile = dense[i * bq : (i + 1) * bq, j * bk : (j + 1) * bk]
+        assert bool(any_vis[i, j]) == bool(tile.any()), (i, j)  # exact for causal AND (window OR prefix)
+        if all_vis[i, j]:
+            assert tile.all(), (i, j)
+    if window is None or prefix == 0:  # no union of two patterns: "fully visible" is exact as well
+        assert all(
+            bool(all_vis[i, j]) == bool(dense[i * bq : (i + 1) * bq, j * bk : (j + 1) * bk].all())
+            for i, j in itertools.product(range(all_vis.shape[0]), range(all_vis.shape[1]))
+        )
+
+
+@pytest.mark.parametrize("padded", [False, True])
+@pytest.mark.parametrize("window,prefix", [(None, 0), (40, 0), (40, 130)])
+def test_analytic_block_mask_on_cpu(window, prefix, padded):
+    b, s = 2, 300
+    pad = torch.ones(b, s, dtype=torch.bool)
+    if padded:
+        pad[1, :150] = False  # all of block 0 and part of block 1 padded for sequence 1
+    mask = SinkFlexMask(b, s, s, 0, 0, window, prefix, pad if padded else None, None)
+    block_mask = flex_cuda.build_block_mask(mask, "cpu")
+    dense = reference_visible(s, s, window=window, prefix=prefix, padding=pad)[:, 0]  # [B, S, S]
+    assert block_mask.kv_num_blocks.shape[:2] == ((b, 1) if padded else (1, 1))  # B = H = 1 unless padding
+    assert torch.equal(_evaluate(block_mask.mask_mod, s, s, b), dense)  # the exact mask_mod
+    blocks = block_mask.to_dense().expand(b, -1, -1, -1)[:, 0]
+    full_idx = block_mask.full_kv_indices
+    full = _ordered_to_dense(block_mask.full_kv_num_blocks, full_idx, full_idx.shape[-1]).expand(b, -1, -1, -1)[:, 0]
+    n = blocks.shape[-1]
+    for bi, i, j in itertools.product(range(b), range(n), range(n)):
+        tile = dense[bi, i * 128 : (i + 1) * 128, j * 128 : (j + 1) * 128]
+        assert bool(blocks[bi, i, j]) == bool(tile.any()), (bi, i, j)  # every visible pair, no empty tile
+        if full[bi, i, j]:
+            assert tile.all() and tile.shape[1] == 128, (bi, i, j)  # full tiles skip the mask_mod; no ragged keys
+
+
+def test_block_mask_cache():
+    flex_cuda._CACHE.clear()
+    first = flex_cuda.block_mask_for(SinkFlexMask(1, 256, 256, 0, 0, 128, 0, None, None), "cpu")
+    again = flex_cuda.block_mask_for(SinkFlexMask(3, 256, 256, 0, 0, 128, 0, None, None), "cpu")  # next step / batch
+    other = flex_cuda.block_mask_for(SinkFlexMask(1, 256, 256, 0, 0, None, 0, None, None), "cpu")  # full layer
+    assert first is again and first is not other
+    pad = torch.ones(2, 256, dtype=torch.bool)
+    pad[0, :3] = False
+    padded = SinkFlexMask(2, 256, 256, 0, 0, 128, 0, pad, None)
+    assert flex_cuda.block_mask_for(padded, "cpu") is flex_cuda.block_mask_for(padded, "cpu")  # shared by layers
+    next_step = SinkFlexMask(2, 256, 256, 0, 0, 128, 0, pad.clone(), None)
+    assert flex_cuda.block_mask_for(next_step, "cpu") is not flex_cuda.block_mask_for(padded, "cpu")
+    assert len(flex_cuda._CACHE) == 2  # padded masks never enter the process-wide cache
+
+
+def _visited_pairs(mask):
+    plan = blockwise.make_plan(mask, blockwise.Q_BLOCK, blockwise.KV_BLOCK, blockwise.KV_CHUNK)
+    return sum((q1 - q0) * (k1 - k0) for q0, q1, chunks in plan for k0, k1, _ in chunks), plan
+
+
+def test_plan_covers_mask_and_sliding_cost_is_linear():
+    s, w = 1000, 50
+    pad = torch.ones(2, s, dtype=torch.bool)
+    pad[1, :300] = False
+    pad[0, :260] = False
+    mask = SinkFlexMask(2, s, s, 0, 0, w, 7, pad, None)
+    _, plan = _visited_pairs(mask)
+    covered = torch.zeros(s, s, dtype=torch.bool)
+    for q0, q1, chunks in plan:
+        for k0, k1, _ in chunks:
+            covered[q0:q1, k0:k1] = True
+    dense = reference_visible(s, s, window=w, prefix=7, padding=pad)[:, 0].any(0)
+    assert not (dense & ~covered).any()  # every visible pair is visited
+    assert not covered[:, :256].any()  # keys 0..255 are padding in both sequences: their blocks are skipped
+
+    sliding = [_visited_pairs(SinkFlexMask(1, n, n, 0, 0, 128, 0, None, None))[0] for n in (4096, 8192, 16384)]
+    assert sliding[1] == pytest.approx(2 * sliding[0], rel=0.05) and sliding[2] == pytest.approx(
+        4 * sliding[0], rel=0.05
+    )
+    assert sliding[2] < 0.05 * 16384**2  # O(S*w), not O(S^2)
+
+
+def _cfg(**kw):
+    cfg = GptOssConfig(
+        vocab_size=32,
+        hidden_size=16,
+        intermediate_size=16,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        num_key_value_heads=1,
+        head_dim=8,
+        num_local_experts=2,
+        num_experts_per_tok=1,
+        sliding_window=6,
+        layer_types=["sliding_attention", "full_attention"],
+        **kw,
+    )
+    cfg._attn_implementation = "sink_flex"
+    return cfg
+
+
+def test_registered_mask_function_through_transformers_builders():
+    cfg = _cfg()
+    embeds = torch.zeros(2, 20, 16)
+    pad2d = torch.ones(2, 20, dtype=torch.long)
+    pad2d[0, :4] = 0
+    full = create_causal_mask(config=cfg, inputs_embeds=embeds, attention_mask=pad2d, cache=None)
+    sliding = create_sliding_window_causal_mask(config=cfg, inputs_embeds=embeds, attention_mask=pad2d, cache=None)
+    assert isinstance(full, SinkFlexMask) and isinstance(sliding, SinkFlexMask)
+    assert (full.window, sliding.window) == (None, 6) and full.analytic and sliding.analytic
+    padding = pad2d.bool()
+    assert torch.equal(_evaluate(full.mask_mod, 20, 20, 2), reference_visible(20, 20, padding=padding)[:, 0])
+    assert torch.equal(
+        _evaluate(sliding.mask_mod, 20, 20, 2), reference_visible(20, 20, window=6, padding=padding)[:, 0]
+    )
+    no_pad = create_causal_mask(config=cfg, inputs_embeds=embeds, attention_mask=torch.ones(2, 20), cache=None)
+    assert no_pad.padding is None  # all-ones padding adds nothing (keeps the BlockMask broadcast over batch)
+
+    # an overlay we do not recognize (SinkMoe-style prefix lambda): kept and evaluated exactly, prefix from config
+    cfg_p = _cfg()
+    cfg_p.visible_prefix_length = 3
+    overlay = lambda b, h, q, kv: (kv < 3) & (kv <= q)  # noqa: E731
+    with_prefix = create_sliding_window_causal_mask(
+        config=cfg_p, inputs_embeds=embeds, attention_mask=None, cache=None, or_mask_function=overlay
+    )
+    assert not with_prefix.analytic and (with_prefix.window, with_prefix.prefix) == (6, 3)
+    assert torch.equal(_evaluate(with_prefix.mask_mod, 20, 20), reference_visible(20, 20, window=6, prefix=3)[:, 0])
+
+
+def test_registered_mask_function_refuses_bidirectional():
+    with pytest.raises(ValueError, match="only causal"):
+        sink_flex_mask(1, 4, 4, mask_function=masking_utils.bidirectional_mask_function, config=_cfg())

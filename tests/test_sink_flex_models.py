@@ -1,0 +1,185 @@
+"""sink_flex inside real models vs transformers' eager, on CPU: SinkMoe (with a visible prefix), GptOss (sinks via
+s_aux), and models without sinks (Llama, Qwen3, Mistral); logits, loss and every parameter's gradient in fp32,
+bf16 accuracy, greedy generation with KV caches (sliding caches included), loading paths, and the flex kernel run
+uncompiled under no_grad."""
+
+import pytest
+import torch
+from transformers import AutoModelForCausalLM, GptOssConfig, LlamaConfig, MistralConfig, Qwen3Config
+
+from modeling_sinkmoe import SinkMoeConfig, blockwise
+
+pytestmark = pytest.mark.filterwarnings("ignore:flex_attention called without torch.compile")
+
+
+COMMON = dict(
+    vocab_size=128, hidden_size=64, num_hidden_layers=2, num_attention_heads=4, num_key_value_heads=2, head_dim=16
+)
+MOE = dict(
+    intermediate_size=64,
+    num_local_experts=4,
+    num_experts_per_tok=2,
+    sliding_window=8,
+    layer_types=["sliding_attention", "full_attention"],
+)
+CONFIGS = {
+    "sinkmoe": lambda: SinkMoeConfig(**COMMON, **MOE, visible_prefix_length=3),
+    "gpt_oss": lambda: GptOssConfig(**COMMON, **MOE),
+    "llama": lambda: LlamaConfig(**COMMON, intermediate_size=128),
+    "qwen3": lambda: Qwen3Config(**COMMON, intermediate_size=128),
+    "mistral": lambda: MistralConfig(**COMMON, intermediate_size=128, sliding_window=8),
+}
+
+
+def _randomize(model, seed=0):
+    """Weights large enough that attention (and sinks) visibly move the logits: at init (std 0.02) they barely do."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if "norm" in name:
+                continue
+            std = 1.0 if name.endswith("sinks") else 0.15 if p.dim() >= 2 else 0.05
+            p.copy_(torch.randn(p.shape, generator=g) * std)
+    return model
+
+
+def _pair(arch, dtype=torch.float32):
+    eager = _randomize(AutoModelForCausalLM.from_config(CONFIGS[arch](), attn_implementation="eager", dtype=dtype))
+    ours = AutoModelForCausalLM.from_config(CONFIGS[arch](), attn_implementation="sink_flex", dtype=dtype)
+    ours.load_state_dict(eager.state_dict())
+    return eager, ours
+
+
+def _batch(seq=37, left_pad=5, seed=1):
+    ids = torch.randint(0, 128, (2, seq), generator=torch.Generator().manual_seed(seed))
+    attn = torch.ones_like(ids)
+    attn[1, :left_pad] = 0
+    labels = ids.masked_fill(attn == 0, -100)
+    # the first real token would be predicted from a fully masked (padding) row, whose output is defined as 0 here
+    # and as a uniform average in eager: neither means anything, so it carries no loss
+    labels[1, left_pad] = -100
+    return ids, attn, labels
+
+
+@pytest.fixture(params=["default-blocks", "small-blocks"])
+def blocks(request, monkeypatch):
+    if request.param == "small-blocks":  # several query blocks and key chunks at these short lengths
+        monkeypatch.setattr(blockwise, "Q_BLOCK", 16)
+        monkeypatch.setattr(blockwise, "KV_BLOCK", 8)
+        monkeypatch.setattr(blockwise, "KV_CHUNK", 16)
+    return request.param
+
+
+@pytest.mark.parametrize("arch", list(CONFIGS))
+def test_forward_backward_matches_eager_fp32(arch, blocks):
+    eager, ours = _pair(arch)
+    ids, attn, labels = _batch()
+    out_e = eager(input_ids=ids, attention_mask=attn, labels=labels)
+    out_o = ours(input_ids=ids, attention_mask=attn, labels=labels)
+    valid = attn.bool()
+    assert (out_e.logits[valid] - out_e.logits[valid].mean()).abs().max() > 0.1  # the test can see a difference
+    torch.testing.assert_close(out_o.logits[valid], out_e.logits[valid], atol=1e-5, rtol=0)
+    torch.testing.assert_close(out_o.loss, out_e.loss, atol=1e-6, rtol=0)
+    out_e.loss.backward()
+    out_o.loss.backward()
+    grads_o = dict(ours.named_parameters())
+    checked = 0
+    for name, p in eager.named_parameters():
+        if p.grad is None:
+            assert grads_o[name].grad is None, name
+            continue
+        torch.testing.assert_close(grads_o[name].grad, p.grad, atol=1e-5, rtol=0, msg=lambda m, n=name: f"{n}: {m}")
+        checked += 1
+    assert checked >= 10
+    if arch in ("sinkmoe", "gpt_oss"):
+        assert all(ours.model.layers[i].self_attn.sinks.grad.abs().max() > 1e-4 for i in range(2))
+
+
+def _fp64_reference_error(eager_bf16, ours_bf16, ids, attn):
+    ref = AutoModelForCausalLM.from_config(
+        eager_bf16.config, attn_implementation="eager", experts_implementation="eager", dtype=torch.float64
+    )
+    ref.load_state_dict({k: v.double() for k, v in eager_bf16.state_dict().items()})
+    valid = attn.bool()
+    with torch.no_grad():
+        want = ref(input_ids=ids, attention_mask=attn).logits[valid]
+        err_e = (eager_bf16(input_ids=ids, attention_mask=attn).logits[valid].double() - want).abs().mean()
+        err_o = (ours_bf16(input_ids=ids, attention_mask=attn).logits[valid].double() - want).abs().mean()
+    return err_o.item(), err_e.item()
+
+
+@pytest.mark.parametrize("arch", ["llama", "sinkmoe"])
+def test_bf16_error_vs_fp64_no_worse_than_eager_bf16(arch):
+    """Model-level: mean |logit error| of sink_flex-bf16 vs an fp64 eager model is at most 1.1x eager-bf16's (the
+    non-attention layers round identically in both; attention in sink_flex keeps scores and LSE in fp32)."""
+    eager, ours = _pair(arch, dtype=torch.bfloat16)
+    ids, attn, _ = _batch(seq=48, left_pad=0)  # fp64 eager turns fully padded rows into NaN (finfo.min + score)
+    err_o, err_e = _fp64_reference_error(eager, ours, ids, attn)
+    assert err_o <= 1.1 * err_e, (err_o, err_e)
+
+
+@pytest.mark.parametrize("arch", ["sinkmoe", "gpt_oss", "llama", "mistral"])
+def test_greedy_generate_matches_eager(arch):
+    eager, ours = _pair(arch)
+    eager.eval()
+    ours.eval()
+    ids, attn, _ = _batch(seq=14, left_pad=4)
+    kwargs = dict(attention_mask=attn, max_new_tokens=16, do_sample=False, pad_token_id=0)
+    with torch.no_grad():
+        tokens_e = eager.generate(ids, **kwargs)
+        tokens_o = ours.generate(ids, **kwargs)
+    assert tokens_e.shape[1] == 30  # past the sliding window (8): sliding caches and offsets are exercised
+    assert torch.equal(tokens_o, tokens_e)
+
+
+@pytest.mark.parametrize("arch", ["sinkmoe", "gpt_oss", "llama"])
+def test_flex_kernel_under_no_grad_matches_eager(arch, monkeypatch):
+    """The CUDA kernel's code path (analytic BlockMask + FlexAttention + sink rescale), uncompiled on CPU."""
+    monkeypatch.setenv("SINK_FLEX_KERNEL", "flex")
+    eager, ours = _pair(arch)
+    ids, attn, _ = _batch(seq=150, left_pad=20)  # > one 128-block: partial, full and skipped tiles
+    valid = attn.bool()
+    with torch.no_grad():
+        logits_e = eager(input_ids=ids, attention_mask=attn).logits
+        logits_o = ours(input_ids=ids, attention_mask=attn).logits
+    torch.testing.assert_close(logits_o[valid], logits_e[valid], atol=1e-5, rtol=0)
+
+
+def test_from_pretrained_and_set_attn_implementation(tmp_path):
+    eager, _ = _pair("gpt_oss")
+    eager.save_pretrained(tmp_path)
+    loaded = AutoModelForCausalLM.from_pretrained(tmp_path, attn_implementation="sink_flex")
+    assert loaded.config._attn_implementation == "sink_flex"
+    switched = AutoModelForCausalLM.from_pretrained(tmp_path, attn_implementation="eager")
+    switched.set_attn_implementation("sink_flex")
+    assert switched.config._attn_implementation == "sink_flex"
+    ids, attn, _ = _batch()
+    valid = attn.bool()
+    with torch.no_grad():
+        want = eager(input_ids=ids, attention_mask=attn).logits[valid]
+        torch.testing.assert_close(loaded(input_ids=ids, attention_mask=attn).logits[valid], want, atol=1e-5, rtol=0)
+        torch.testing.assert_close(switched(input_ids=ids, attention_mask=attn).logits[valid], want, atol=1e-5, rtol=0)
+
+
+def test_sinkmoe_tiny_checkpoint_loads_with_sink_flex(tmp_path):
+    from modeling_sinkmoe.tiny import build_tiny_checkpoint
+
+    path = build_tiny_checkpoint(tmp_path / "ckpt", visible_prefix_length=4, sliding_window=8)
+    ours = AutoModelForCausalLM.from_pretrained(path, attn_implementation="sink_flex")
+    eager = AutoModelForCausalLM.from_pretrained(path, attn_implementation="eager")
+    _randomize(eager)
+    ours.load_state_dict(eager.state_dict())
+    ids = torch.randint(0, ours.config.vocab_size, (1, 40), generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        torch.testing.assert_close(ours(input_ids=ids).logits, eager(input_ids=ids).logits, atol=1e-5, rtol=0)
+
+
+def test_dropout_in_training_is_refused():
+    cfg = CONFIGS["gpt_oss"]()
+    cfg.attention_dropout = 0.1
+    model = AutoModelForCausalLM.from_config(cfg, attn_implementation="sink_flex")
+    model.train()
+    with pytest.raises(ValueError, match="dropout"):
+        model(input_ids=torch.zeros(1, 4, dtype=torch.long))
+    model.eval()  # eval passes dropout=0.0
+    model(input_ids=torch.zeros(1, 4, dtype=torch.long))
