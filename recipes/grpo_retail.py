@@ -1,0 +1,213 @@
+"""Train a tool-using agent on tau2-bench retail with multi-turn GRPO.
+
+    accelerate launch recipes/grpo_retail.py                                   # tiny CPU default (configs/tiny_cpu.yaml)
+    accelerate launch --config_file recipes/accelerate/fsdp2.yaml recipes/grpo_retail.py \
+        --config recipes/configs/gpt_oss_20b.yaml
+
+Every field of the three dataclasses (`RetailArguments`, `MultiTurnGRPOConfig`, TRL's `ModelConfig`) can be set in the
+YAML given with `--config` and overridden on the command line. Without `--config`, `configs/tiny_cpu.yaml` applies.
+`output_dir` ends up with the final model, `metrics.jsonl`, `episodes.jsonl`, `learning_curve.png` and
+`summary.json`. Bad input fails with one `error:` line before training starts.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+
+os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
+
+import recipe_utils as ru  # noqa: E402  (the recipes folder is on sys.path when a recipe runs)
+
+DEFAULT_CONFIG = Path(__file__).parent / "configs" / "tiny_cpu.yaml"
+
+
+@dataclass
+class RetailArguments:
+    domain: str = field(default="retail", metadata={"help": "tau2 domain whose tasks are trained on."})
+    train_split: str = field(default="train", metadata={"help": "Task split trained on (tau2's split_tasks.json)."})
+    eval_split: str = field(default="test", metadata={"help": "Held-out split for the validation reward mean@1."})
+    num_train_tasks: int | None = field(default=None, metadata={"help": "Use only the first N training tasks."})
+    num_eval_tasks: int | None = field(default=None, metadata={"help": "Validate on the first N held-out tasks."})
+    overwrite_output_dir: bool = field(default=False, metadata={"help": "Delete a previous run in output_dir first."})
+
+
+def parse_args(argv: list[str] | None = None):
+    from trl import ModelConfig, TrlParser
+
+    from trainer import MultiTurnGRPOConfig
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--config" not in argv:
+        argv = ["--config", str(DEFAULT_CONFIG), *argv]
+    parser = TrlParser((RetailArguments, MultiTurnGRPOConfig, ModelConfig))
+    try:
+        script, args, model_args = parser.parse_args_and_config(argv)
+    except (ValueError, TypeError, FileNotFoundError) as e:  # argparse's own errors already exit with a message
+        raise ru.RecipeError(str(e).strip().splitlines()[0]) from e
+    ru.check_field_types(script, model_args)
+    return script, args, model_args
+
+
+def task_datasets(script: RetailArguments):
+    from envs import load_tasks
+
+    def take(dataset, n):
+        return dataset if n is None else dataset.select(range(min(n, len(dataset))))
+
+    try:
+        train = take(load_tasks(script.domain, script.train_split), script.num_train_tasks)
+        evaluation = take(load_tasks(script.domain, script.eval_split), script.num_eval_tasks)
+    except (ValueError, KeyError) as e:
+        raise ru.RecipeError(f"cannot load tasks: {e}") from e
+    return train, (evaluation if len(evaluation) else None)
+
+
+def probe_environment(env_factory, row: dict) -> None:
+    """Reset one env on the first task: an unreachable user-simulator endpoint fails here, not mid-training."""
+    try:
+        env = env_factory()
+        env.reset(options=row)
+        env.close()
+    except Exception as e:  # any failure here is a setup problem the user must fix
+        raise ru.RecipeError(f"environment failed to start: {type(e).__name__}: {e}") from e
+
+
+def resume_point(args) -> str | None:
+    """`--resume_from_checkpoint true` means the newest complete checkpoint in output_dir; a path is taken as is."""
+    value = args.resume_from_checkpoint
+    if value in (None, False, "", "false", "False"):
+        return None
+    removed = ru.remove_incomplete_checkpoints(args.output_dir)
+    if removed:
+        print(f"removed incomplete checkpoints: {', '.join(p.name for p in removed)}")
+    if value in (True, "true", "True"):
+        complete = ru.complete_checkpoints(args.output_dir)
+        if not complete:
+            raise ru.RecipeError(f"no complete checkpoint to resume from in {args.output_dir!r}")
+        return str(complete[-1])
+    if not (Path(value) / ru.COMPLETE_MARKER).exists():
+        raise ru.RecipeError(f"{value!r} is not a complete checkpoint of this recipe")
+    return value
+
+
+def make_callback(output_dir: str):
+    from transformers import TrainerCallback
+
+    class RecipeCallback(TrainerCallback):
+        """Marks finished checkpoints, keeps metrics.jsonl current, and turns Ctrl-C into a clean stop."""
+
+        interrupted = False
+
+        def on_save(self, args, state, control, **kwargs):
+            if state.is_world_process_zero:
+                (Path(output_dir) / f"checkpoint-{state.global_step}" / ru.COMPLETE_MARKER).touch()
+
+        def on_log(self, args, state, control, logs=None, **kwargs):
+            if state.is_world_process_zero:
+                ru.write_jsonl_atomic(Path(output_dir) / "metrics.jsonl", state.log_history)
+
+        def on_step_end(self, args, state, control, **kwargs):
+            if self.interrupted:
+                control.should_save = control.should_training_stop = True
+
+    return RecipeCallback()
+
+
+def handle_ctrl_c(callback) -> None:
+    """First Ctrl-C: finish the step, save a complete checkpoint, stop. Second: stop now (the partial save, if any,
+    has no completion marker and is removed on resume)."""
+
+    def on_sigint(signum, frame):
+        if callback.interrupted:
+            raise KeyboardInterrupt
+        callback.interrupted = True
+        print("\ninterrupted: finishing this step and saving a checkpoint (Ctrl-C again to stop now)", file=sys.stderr)
+
+    signal.signal(signal.SIGINT, on_sigint)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    import gymnasium
+    from trl import get_peft_config
+
+    import envs  # noqa: F401  (registers the Gymnasium ids)
+    from trainer import MultiTurnGRPOTrainer
+
+    script, args, model_args = parse_args(argv)
+    attn = ru.check_attn_implementation(model_args.attn_implementation)
+    ru.check_output_dir(args.output_dir, args.resume_from_checkpoint, script.overwrite_output_dir)
+    resume = resume_point(args)
+    train, evaluation = task_datasets(script)
+    env_factory = partial(gymnasium.make, args.env_id, **args.env_kwargs)
+    probe_environment(env_factory, train[0])
+    model, tokenizer, model_path = ru.load_model(model_args.model_name_or_path, attn, model_args.dtype)
+
+    callback = make_callback(args.output_dir)
+    trainer = MultiTurnGRPOTrainer(model, args=args, env_factory=env_factory, train_dataset=train,
+                                   eval_dataset=evaluation, processing_class=tokenizer, callbacks=[callback],
+                                   peft_config=get_peft_config(model_args))
+    handle_ctrl_c(callback)
+    start = time.perf_counter()
+    trainer.train(resume_from_checkpoint=resume)
+    seconds = time.perf_counter() - start
+    if not callback.interrupted:
+        trainer.save_model(args.output_dir)
+    summary = summarize(trainer, model_path, attn, seconds, interrupted=callback.interrupted)
+    if trainer.is_world_process_zero():
+        out = Path(args.output_dir)
+        ru.write_jsonl_atomic(out / "metrics.jsonl", trainer.state.log_history)
+        ru.plot_learning_curve(trainer.state.log_history, out / "learning_curve.png")
+        ru.write_atomic(out / "summary.json", json.dumps(summary, indent=2))
+        print_summary(summary)
+    return summary
+
+
+def summarize(trainer, model_path: str, attn: str, seconds: float, interrupted: bool) -> dict:
+    history = trainer.state.log_history
+
+    def series(key):
+        return [(row["step"], row[key]) for row in history if key in row]
+
+    return {
+        "model": model_path,
+        "attn_implementation": attn,
+        "steps": trainer.state.global_step,
+        "train_seconds": round(seconds, 1),
+        "interrupted": interrupted,
+        "train_reward": series("episode/reward_mean"),
+        "trajectory_reward_proxy": series("traces/trajectory_reward_proxy"),
+        "val_reward_mean@1": series("eval_traces/val_reward_mean@1"),
+        "output_dir": trainer.args.output_dir,
+    }
+
+
+def print_summary(summary: dict) -> None:
+    def last(key):
+        values = summary[key]
+        return f"{values[-1][1]:.3f} (step {values[-1][0]})" if values else "n/a"
+
+    rows = [
+        ("model", summary["model"]),
+        ("attn_implementation", summary["attn_implementation"]),
+        ("steps", summary["steps"]),
+        ("train time", f"{summary['train_seconds']} s"),
+        ("train reward, last batch", last("train_reward")),
+        ("trajectory reward proxy", last("trajectory_reward_proxy")),
+        ("validation reward mean@1", last("val_reward_mean@1")),
+        ("output_dir", summary["output_dir"]),
+    ]
+    width = max(len(k) for k, _ in rows)
+    print("\n| " + "what".ljust(width) + " | value |\n|" + "-" * (width + 2) + "|-------|")
+    for key, value in rows:
+        print(f"| {key.ljust(width)} | {value} |")
+
+
+if __name__ == "__main__":
+    ru.run_main(main)

@@ -1,0 +1,183 @@
+"""What the recipes share: resolving the model (the tiny default included), checks that fail before any training
+starts with one clear line, atomic file writes, complete-checkpoint bookkeeping, the learning-curve plot.
+
+It holds no training logic; that is `trainer/`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import sys
+import tempfile
+import types
+import typing
+from collections.abc import Callable
+from pathlib import Path
+
+COMPLETE_MARKER = "CHECKPOINT_COMPLETE"
+BUILT_IN_ATTENTION = ("eager", "sdpa", "flex_attention", "flash_attention_2", "flash_attention_3", "sink_flex")
+
+
+class RecipeError(Exception):
+    """A problem with the user's input, reported as one line and a non-zero exit before any training starts."""
+
+
+def run_main(main: Callable[[], object]) -> None:
+    """Run a recipe's main; a RecipeError becomes `error: ...` on stderr and exit status 2."""
+    try:
+        main()
+    except RecipeError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+def cache_dir() -> Path:
+    root = os.environ.get("SINKFLEX_CACHE") or os.path.join(os.environ.get("XDG_CACHE_HOME", "~/.cache"), "sinkflex-rl")
+    return Path(root).expanduser()
+
+
+def default_tiny_checkpoint() -> Path:
+    """The tiny SinkMoe checkpoint in the cache folder, built offline the first time (a few seconds)."""
+    from modeling_sinkmoe.tiny import build_tiny_checkpoint
+
+    root = cache_dir()
+    path = root / "tiny-sinkmoe"
+    if not (path / COMPLETE_MARKER).exists():
+        root.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(dir=root))
+        build_tiny_checkpoint(tmp)
+        (tmp / COMPLETE_MARKER).touch()
+        shutil.rmtree(path, ignore_errors=True)
+        os.replace(tmp, path)
+    return path
+
+
+def check_attn_implementation(name: str | None) -> str:
+    from transformers import AttentionInterface
+
+    name = name or "sink_flex"
+    known = set(BUILT_IN_ATTENTION) | set(AttentionInterface._global_mapping)
+    if name not in known:
+        raise RecipeError(f"unknown attn_implementation {name!r}; choose one of {', '.join(sorted(known))}")
+    return name
+
+
+def load_model(name_or_path: str | None, attn_implementation: str, dtype: str | None = None):
+    """(model, tokenizer, resolved path); any loading failure becomes a RecipeError naming the checkpoint."""
+    import modeling_sinkmoe  # noqa: F401  (registers sinkmoe and sink_flex)
+    from modeling_sinkmoe.loading import load_model_and_tokenizer
+
+    path = str(name_or_path or default_tiny_checkpoint())
+    kwargs = {"dtype": dtype} if dtype not in (None, "auto") else {}
+    try:
+        model, tokenizer = load_model_and_tokenizer(path, attn_implementation=attn_implementation, **kwargs)
+    except (OSError, ValueError, KeyError) as e:
+        first_line = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise RecipeError(f"cannot load model {path!r}: {first_line}") from e
+    return model, tokenizer, path
+
+
+def check_output_dir(output_dir: str, resume: str | bool | None, overwrite: bool) -> None:
+    """Refuse to mix two runs in one folder: a non-empty output_dir needs --resume_from_checkpoint or --overwrite."""
+    path = Path(output_dir)
+    if not path.exists() or not any(path.iterdir()):
+        return
+    if overwrite:
+        shutil.rmtree(path)
+    elif not resume:
+        raise RecipeError(
+            f"output_dir {output_dir!r} already holds a run; pass --resume_from_checkpoint true to continue it, "
+            "--overwrite_output_dir true to replace it, or another --output_dir"
+        )
+
+
+def check_field_types(*configs) -> None:
+    """YAML values bypass argparse's conversion: catch a str/list/dict where the dataclass expects another type."""
+    for config in configs:
+        hints = typing.get_type_hints(type(config))
+        for f in dataclasses.fields(config):
+            value, expected = getattr(config, f.name), hints.get(f.name)
+            allowed = _plain_types(expected)
+            if value is None or allowed is None or isinstance(value, allowed):
+                continue
+            if float in allowed and isinstance(value, int) and not isinstance(value, bool):
+                continue
+            raise RecipeError(
+                f"{type(config).__name__}.{f.name} must be {' or '.join(t.__name__ for t in allowed)}, "
+                f"got {type(value).__name__} {value!r}"
+            )
+
+
+def _plain_types(hint) -> tuple[type, ...] | None:
+    """The builtin types a hint admits, or None when it's anything fancier (enums, literals, unions of classes)."""
+    plain = (bool, int, float, str, list, dict)
+    args = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
+    out = []
+    for a in args:
+        a = typing.get_origin(a) or a
+        if a is type(None):
+            continue
+        if a not in plain:
+            return None
+        out.append(a)
+    return tuple(out) or None
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write to a temporary file beside `path`, then rename: readers never see half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def write_jsonl_atomic(path: Path, rows: list[dict]) -> None:
+    write_atomic(path, "".join(json.dumps(r, default=str) + "\n" for r in rows))
+
+
+def complete_checkpoints(output_dir: str) -> list[Path]:
+    """`checkpoint-N` folders whose save finished (marked by the recipe's callback), oldest first."""
+    found = [p for p in Path(output_dir).glob("checkpoint-*") if (p / COMPLETE_MARKER).exists()]
+    return sorted(found, key=lambda p: int(p.name.split("-")[-1]))
+
+
+def remove_incomplete_checkpoints(output_dir: str) -> list[Path]:
+    """A save interrupted by Ctrl-C or a kill leaves a folder without the marker: it must never be resumed from."""
+    broken = [p for p in Path(output_dir).glob("checkpoint-*") if not (p / COMPLETE_MARKER).exists()]
+    for p in broken:
+        shutil.rmtree(p)
+    return broken
+
+
+def plot_learning_curve(log_history: list[dict], path: Path) -> None:
+    """Validation reward mean@1 and the two training proxies against step, as in the paper's figure."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    series = {
+        "validation reward mean@1": "eval_traces/val_reward_mean@1",
+        "training score proxy": "traces/train_score_proxy",
+        "trajectory reward proxy": "traces/trajectory_reward_proxy",
+    }
+    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=100)
+    for label, key in series.items():
+        points = [(row["step"], row[key]) for row in log_history if key in row]
+        if points:
+            ax.plot(*zip(*points, strict=True), marker="o", ms=3, label=label)
+    ax.set_xlabel("step")
+    ax.set_ylabel("reward")
+    ax.set_ylim(-0.05, 1.05)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)
