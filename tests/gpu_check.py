@@ -1,0 +1,95 @@
+"""One-shot GPU check of sink_flex (at most ~8 minutes): the ``cuda`` tests, then a CUDA peak-memory table.
+
+    python tests/gpu_check.py                 # tests + table
+    python tests/gpu_check.py --skip-tests    # table only
+
+The table uses the fixed GptOss config of recipes/memory_benchmark.py (4 layers, sliding 128 / full, GQA 8/2) in
+bf16, batch 1, one forward + backward with labels after one warm-up step (so compilation is not timed), and reports
+``torch.cuda.max_memory_allocated`` during the step minus the memory allocated before it. Points that would start
+after ``--budget`` seconds are skipped, an OOM is reported and the next point still runs. Paste the output in notes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def measure(backend: str, length: int, dtype) -> dict:
+    import torch
+    from transformers import AutoModelForCausalLM
+
+    sys.path.insert(0, str(ROOT / "recipes"))
+    from memory_benchmark import gpt_oss_cpu
+
+    import modeling_sinkmoe  # noqa: F401
+
+    torch.manual_seed(0)
+    model = AutoModelForCausalLM.from_config(gpt_oss_cpu(), attn_implementation=backend, dtype=dtype).cuda().train()
+    ids = torch.randint(0, model.config.vocab_size, (1, length), device="cuda")
+    try:
+        model(input_ids=ids, labels=ids).loss.backward()  # warm-up / compile
+        model.zero_grad(set_to_none=True)
+        torch.cuda.synchronize()
+        before = torch.cuda.memory_allocated()
+        torch.cuda.reset_peak_memory_stats()
+        start = time.perf_counter()
+        model(input_ids=ids, labels=ids).loss.backward()
+        torch.cuda.synchronize()
+        step = time.perf_counter() - start
+        peak = (torch.cuda.max_memory_allocated() - before) / 2**30
+        return {"status": "ok", "peak_gb": round(peak, 3), "step_s": round(step, 3), "tok_s": round(length / step)}
+    except torch.OutOfMemoryError:
+        return {"status": "oom"}
+    finally:
+        del model, ids
+        gc.collect()
+        torch.cuda.empty_cache()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--skip-tests", action="store_true")
+    parser.add_argument("--budget", type=float, default=450.0, help="seconds after which no new point starts")
+    parser.add_argument("--eager", nargs="+", type=int, default=[2048, 8192, 16384])
+    parser.add_argument("--sink-flex", nargs="+", type=int, default=[2048, 8192, 16384, 65536, 131072])
+    args = parser.parse_args()
+    t0 = time.time()
+
+    import torch
+
+    if not torch.cuda.is_available():
+        print("no CUDA GPU: nothing to check")
+        return 1
+    print(f"torch {torch.__version__}, {torch.cuda.get_device_name()}")
+    rc = 0
+    if not args.skip_tests:
+        cmd = [sys.executable, "-m", "pytest", "-m", "cuda", "-q", "-rA", "tests/test_sink_flex_cuda.py"]
+        rc = subprocess.call(cmd, cwd=ROOT, timeout=max(60.0, args.budget - 120))
+        print(f"cuda tests: exit code {rc} after {time.time() - t0:.0f} s", flush=True)
+
+    rows = []
+    for backend, lengths in (("eager", args.eager), ("sink_flex", args.sink_flex)):
+        for length in lengths:
+            if time.time() - t0 > args.budget:
+                rows.append((backend, length, {"status": "skipped (budget)"}))
+                continue
+            result = measure(backend, length, torch.bfloat16)
+            rows.append((backend, length, result))
+            print(backend, length, result, flush=True)
+    print("\n| backend | tokens | peak - before (GiB) | step (s) | tokens/s | status |\n|---|---|---|---|---|---|")
+    for backend, length, r in rows:
+        cells = [backend, length, r.get("peak_gb", "-"), r.get("step_s", "-"), r.get("tok_s", "-"), r["status"]]
+        print("| " + " | ".join(str(c) for c in cells) + " |")
+    print(f"\ntotal {time.time() - t0:.0f} s")
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

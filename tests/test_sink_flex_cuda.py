@@ -1,0 +1,138 @@
+"""What only a CUDA GPU runs: the compiled FlexAttention kernel of sink_flex (forward, backward through the LSE, bf16),
+its BlockMask broadcast/caching, GQA without K/V copies, the decode path, and whole models vs eager on the GPU.
+
+Skipped without a GPU (tests/conftest.py); run with ``pytest -m cuda`` or ``python tests/gpu_check.py``.
+fp32 tolerances are 1e-4 here (Triton's fp32 dot products and reduction order differ more from fp64 than CPU's).
+"""
+
+import pytest
+import torch
+from sink_reference import reference_attention, reference_visible
+from test_sink_flex_kernels import CASES, D, _Module, _padding
+from test_sink_flex_models import _batch, _pair
+from transformers.models.gpt_oss.modeling_gpt_oss import eager_attention_forward as gpt_oss_eager
+
+from modeling_sinkmoe import flex_cuda, sink_flex
+from modeling_sinkmoe.masks import SinkFlexMask
+
+pytestmark = pytest.mark.cuda
+CUDA = "cuda"
+
+
+def _inputs(b, h, hkv, sq, skv, dtype=torch.float32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    make = lambda *shape: torch.randn(*shape, generator=g).to(CUDA, dtype).requires_grad_()  # noqa: E731
+    return make(b, h, sq, D), make(b, hkv, skv, D), make(b, hkv, skv, D), make(h).float().detach().requires_grad_()
+
+
+def _case(case, dtype=torch.float32):
+    b, h, hkv, sq, skv, window, prefix, left = case
+    q, k, v, sinks = _inputs(b, h, hkv, sq, skv, dtype)
+    pad = _padding(b, skv, left)
+    mask = SinkFlexMask(b, sq, skv, skv - sq, 0, window, prefix, None if pad.all() else pad.to(CUDA), None)
+    visible = reference_visible(sq, skv, skv - sq, 0, window, prefix, pad).to(CUDA)
+    return (q, k, v, sinks), mask, visible
+
+
+@pytest.mark.parametrize("case", CASES[:4], ids=[f"case{i}" for i in range(4)])
+def test_compiled_flex_forward_backward_matches_reference(case):
+    (q, k, v, sinks), mask, visible = _case(case)
+    module = _Module(q.shape[1], k.shape[1])
+    out, _ = sink_flex.sink_flex_attention_forward(module, q, k, v, mask, scaling=D**-0.5, s_aux=sinks)
+    ref = reference_attention(q, k, v, visible, sinks).transpose(1, 2)
+    rows = visible.any(-1, keepdim=True).transpose(1, 2)
+    torch.testing.assert_close(out.double() * rows, ref * rows, atol=1e-4, rtol=0)
+    grad = torch.randn(ref.shape, generator=torch.Generator(CUDA).manual_seed(1), device=CUDA, dtype=ref.dtype)
+    want = torch.autograd.grad((ref * grad * rows).sum(), [q, k, v, sinks])
+    got = torch.autograd.grad((out * grad * rows).sum(), [q, k, v, sinks])
+    for name, g_got, g_want in zip("qkvs", got, want, strict=True):
+        err = (g_got.double() - g_want).abs().max().item()
+        assert err <= 1e-4 * max(1.0, g_want.abs().max().item()), (name, err)
+
+
+def test_compiled_flex_bf16_no_worse_than_eager_bf16():
+    (q, k, v, sinks), mask, visible = _case((2, 8, 2, 1000, 1000, 128, 0, 37), dtype=torch.bfloat16)
+    sinks = sinks.detach().bfloat16()
+    module = _Module(8, 2, sinks)
+    ref = reference_attention(q, k, v, visible, sinks).transpose(1, 2)
+    rows = visible.any(-1, keepdim=True).transpose(1, 2)
+    additive = torch.zeros(visible.shape, device=CUDA, dtype=torch.bfloat16).masked_fill(~visible, -1e30)
+    with torch.no_grad():
+        eager, _ = gpt_oss_eager(module, q, k, v, additive, scaling=D**-0.5)
+    ours, _ = sink_flex.sink_flex_attention_forward(module, q, k, v, mask, scaling=D**-0.5, s_aux=sinks)
+    err_e = ((eager.double() - ref) * rows).abs().max()
+    err_o = ((ours.double() - ref) * rows).abs().max()
+    assert err_o <= 1.0 * err_e, (err_o, err_e)
+
+
+def test_block_mask_broadcast_and_cached_across_layers_and_steps(monkeypatch):
+    flex_cuda._CACHE.clear()
+    builds = []
+    real = flex_cuda.build_block_mask
+    monkeypatch.setattr(flex_cuda, "build_block_mask", lambda *a, **k: builds.append(1) or real(*a, **k))
+    eager, ours = _pair("gpt_oss")
+    ours.to(CUDA)
+    ids = torch.randint(0, 128, (2, 300), device=CUDA)
+    for _ in range(2):  # two training steps, two layer types, no padding
+        ours(input_ids=ids, labels=ids).loss.backward()
+    assert len(builds) == 2
+    assert all(bm.kv_num_blocks.shape[:2] == (1, 1) for bm in flex_cuda._CACHE.values())  # B = H = None
+    attn = torch.ones_like(ids)
+    attn[1, :140] = 0
+    ours(input_ids=ids, attention_mask=attn, labels=ids).loss.backward()
+    assert len(builds) == 4  # padded: once per layer type in this forward, per batch row
+    assert len(flex_cuda._CACHE) == 2
+
+
+def test_gqa_reaches_flex_without_repeated_kv(monkeypatch):
+    seen = []
+    compiled = sink_flex._compiled_flex_sink()
+    monkeypatch.setattr(sink_flex, "_compiled_flex_sink", lambda: lambda *a: seen.append(a[1].shape) or compiled(*a))
+    _, ours = _pair("gpt_oss")
+    ours.to(CUDA)
+    ids = torch.randint(0, 128, (1, 200), device=CUDA)
+    ours(input_ids=ids, labels=ids).loss.backward()
+    assert seen and all(shape[1] == ours.config.num_key_value_heads for shape in seen)
+
+
+@pytest.mark.parametrize("arch", ["sinkmoe", "gpt_oss", "llama"])
+def test_models_on_cuda_match_eager(arch):
+    eager, ours = _pair(arch)
+    eager.to(CUDA)
+    ours.to(CUDA)
+    ids, attn, labels = (t.to(CUDA) for t in _batch(seq=300, left_pad=40))
+    out_e = eager(input_ids=ids, attention_mask=attn, labels=labels)
+    out_o = ours(input_ids=ids, attention_mask=attn, labels=labels)
+    valid = attn.bool()
+    torch.testing.assert_close(out_o.logits[valid], out_e.logits[valid], atol=1e-4, rtol=0)
+    out_e.loss.backward()
+    out_o.loss.backward()
+    grads = dict(ours.named_parameters())
+    for name, p in eager.named_parameters():
+        if p.grad is not None:
+            torch.testing.assert_close(
+                grads[name].grad, p.grad, atol=1e-4, rtol=1e-3, msg=lambda m, n=name: f"{n}: {m}"
+            )
+
+
+@pytest.mark.parametrize("arch", ["sinkmoe", "gpt_oss"])
+def test_generate_on_cuda_matches_eager_and_uses_decode_path(arch, monkeypatch):
+    calls = []
+    real = sink_flex.blockwise_attention
+    monkeypatch.setattr(sink_flex, "blockwise_attention", lambda q, *a: calls.append(q.shape[2]) or real(q, *a))
+    eager, ours = _pair(arch)
+    eager.to(CUDA).eval()
+    ours.to(CUDA).eval()
+    ids, attn, _ = (t.to(CUDA) for t in _batch(seq=40, left_pad=6))
+    kwargs = dict(attention_mask=attn, max_new_tokens=16, do_sample=False, pad_token_id=0)
+    with torch.no_grad():
+        assert torch.equal(ours.generate(ids, **kwargs), eager.generate(ids, **kwargs))
+    assert calls and set(calls) == {1}  # prefill (40 queries) ran on flex, each decode step on the blockwise path
+
+
+def test_eager_tensor_mask_on_cuda_falls_back_exactly():
+    (q, k, v, sinks), _, visible = _case((2, 4, 2, 200, 200, 30, 0, 9))
+    out, _ = sink_flex.sink_flex_attention_forward(_Module(4, 2), q, k, v, visible, s_aux=sinks)
+    ref = reference_attention(q, k, v, visible, sinks).transpose(1, 2)
+    rows = visible.any(-1, keepdim=True).transpose(1, 2)
+    torch.testing.assert_close(out.double() * rows, ref * rows, atol=1e-4, rtol=0)
