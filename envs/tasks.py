@@ -151,6 +151,10 @@ class CopyOnWriteTable(dict):
         self.values()
         return dict.items(self)
 
+    def copy(self) -> dict:
+        self.values()
+        return dict.copy(self)
+
 
 class SnapshotEnvironment(Environment):
     """A tau2 ``Environment`` on a copy-on-write view of the pristine DB, with a memoized DB hash.

@@ -41,7 +41,9 @@ class ToyToolEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, keyword: str = "paris", tool_name: str = "lookup", max_turns: int = 2, num_tasks: int = 64):
+    # "order" is one token in tokenizers trained on tau2's text (such as modeling_sinkmoe.tiny's), so a tiny
+    # model can hit it by emitting a single token.
+    def __init__(self, keyword: str = "order", tool_name: str = "lookup", max_turns: int = 2, num_tasks: int = 64):
         if max_turns < 1:
             raise ValueError(f"max_turns must be >= 1, got {max_turns}")
         self.keyword, self.tool_name, self.max_turns, self.num_tasks = keyword.lower(), tool_name, max_turns, num_tasks

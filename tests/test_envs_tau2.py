@@ -1,6 +1,9 @@
 """Tau2Env on the real tau2-bench retail domain: protocol, oracle scores, grading, bad input, isolation, users."""
 
 import json
+import os
+import subprocess
+import sys
 import time
 
 import gymnasium as gym
@@ -98,6 +101,35 @@ def test_tool_message_text_is_tau2s(env):
         ToolCall(id="c1", name="get_order_details", arguments={"order_id": "#W2378156"}))
     assert obs == [{"role": "tool", "name": "get_order_details", "content": stock.content, "tool_call_id": "c1"}]
     assert (reward, terminated, info["tool_calls"], info["invalid_actions"]) == (0.0, False, 1, 0)
+
+
+_NO_NETWORK = """
+import socket
+attempts = []
+def refuse(*args, **kwargs):  # litellm swallows network errors, so record the attempt as well
+    attempts.append(args)
+    raise RuntimeError("network access attempted")
+socket.socket.connect = socket.socket.connect_ex = socket.create_connection = socket.getaddrinfo = refuse
+import envs
+env = envs.Tau2Env(domain="retail", split="base")
+obs, info = env.reset(options={"task_id": "16"})
+agent = envs.OracleAgent(env.task)
+done = False
+while not done:
+    obs, reward, terminated, truncated, info = env.step(agent.act(obs, info))
+    done = terminated or truncated
+import os
+print(os.environ["LITELLM_LOCAL_MODEL_COST_MAP"], len(attempts), reward)
+"""
+
+
+def test_import_and_episode_never_touch_the_network():
+    # Without the variable set by the caller (conftest sets it): ``import envs`` must set it itself.
+    environ = {k: v for k, v in os.environ.items() if k != "LITELLM_LOCAL_MODEL_COST_MAP"}
+    out = subprocess.run([sys.executable, "-c", _NO_NETWORK], capture_output=True, text=True, timeout=120, env=environ)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "True 0 1.0"
+    assert "remote model cost map" not in out.stderr  # litellm fetches it with its own (non-socket) client
 
 
 # ------------------------------------------------------------------------------------------ oracle and grading

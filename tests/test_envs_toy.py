@@ -29,7 +29,7 @@ def test_reset_observation_and_tools():
     env = ToyToolEnv()
     obs, info = env.reset(seed=0, options={"task_id": "toy-1"})
     assert [m["role"] for m in obs] == ["system", "user"]
-    assert "paris" in obs[1]["content"]
+    assert "order" in obs[1]["content"]
     assert info["tools"][0]["function"]["name"] == "lookup"
     assert info["task_id"] == "toy-1" and info["turns"] == 0
 
@@ -37,7 +37,7 @@ def test_reset_observation_and_tools():
 def test_keyword_first_try_scores_one():
     env = ToyToolEnv()
     env.reset(seed=0)
-    _, reward, terminated, truncated, info = env.step("Paris!")
+    _, reward, terminated, truncated, info = env.step("ORDER!")
     assert (reward, terminated, truncated) == (1.0, True, False)
     assert info["termination_reason"] == "hit"
 
@@ -56,11 +56,11 @@ def test_second_try_discount_and_near_miss():
     env.reset(seed=0)
     obs, reward, terminated, _, _ = env.step("london")
     assert (reward, terminated) == (0.0, False) and obs[-1]["role"] == "user"
-    _, reward, terminated, _, _ = env.step("it is paris")
+    _, reward, terminated, _, _ = env.step("my order")
     assert terminated and reward == SECOND_TRY_DISCOUNT
 
     env.reset(seed=0)
-    env.step("par")
+    env.step("ord")
     _, reward, terminated, _, info = env.step("nothing")
     assert terminated and info["termination_reason"] == "no_hit"
     assert reward == pytest.approx(NEAR_MISS_SCALE * 3 / 5)
@@ -98,11 +98,11 @@ def test_bad_actions_become_tool_errors(action, fragment):
 def test_step_after_end_and_unknown_task():
     env = ToyToolEnv()
     with pytest.raises(ResetNeeded):
-        env.step("paris")
+        env.step("order")
     env.reset(seed=0)
-    env.step("paris")
+    env.step("order")
     with pytest.raises(ResetNeeded):
-        env.step("paris")
+        env.step("order")
     with pytest.raises(ValueError, match="toy-999"):
         env.reset(options={"task_id": "toy-999"})
 
