@@ -49,7 +49,8 @@ def final_message(task: Task) -> str:
 
 
 def _plan(task: Task, tool_types: dict[str, ToolType]) -> list[dict]:
-    actions = task.evaluation_criteria.actions or [] if task.evaluation_criteria is not None else []
+    criteria = task.evaluation_criteria
+    actions = (criteria.actions or []) if criteria is not None else []
     plan = [_text(IDENTIFY)]
     for i, action in enumerate(a for a in actions if a.requestor == "assistant"):
         if tool_types.get(action.name) is ToolType.WRITE:

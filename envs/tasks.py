@@ -76,13 +76,11 @@ def domain_data(domain: str) -> DomainData:
     )
 
 
-def get_task(domain: str, task_id: str, split: str | None = None) -> Task:
-    data = domain_data(domain)
-    ids = data.tasks if split is None else split_ids(domain, split)
-    if task_id not in ids:
-        where = f"domain {domain!r}" + (f", split {split!r}" if split else "")
-        raise ValueError(f"Unknown task id {task_id!r} in tau2 {where}.")
-    return data.tasks[task_id]
+def get_task(domain: str, task_id: str) -> Task:
+    tasks = domain_data(domain).tasks
+    if task_id not in tasks:
+        raise ValueError(f"Unknown task id {task_id!r} in tau2 domain {domain!r} (or a task Tau2Env does not support).")
+    return tasks[task_id]
 
 
 def split_ids(domain: str, split: str) -> tuple[str, ...]:

@@ -74,6 +74,7 @@ class Tau2Env(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
+        self._done = True  # until this reset succeeds (the user simulator may raise)
         options = options or {}
         if options.get("domain", self.domain) != self.domain:
             raise ValueError(f"Task row for domain {options['domain']!r} passed to a {self.domain!r} Tau2Env.")
@@ -122,7 +123,11 @@ class Tau2Env(gym.Env):
         if STOP in content:
             return [], "agent_stop"
         self._dialogue.append({"role": "assistant", "content": content})
-        reply = self.user.respond([dict(m) for m in self._dialogue]).strip() or "..."
+        try:
+            reply = self.user.respond([dict(m) for m in self._dialogue]).strip() or "..."
+        except Exception:  # e.g. UserSimulatorError: the episode cannot go on consistently
+            self._done = True
+            raise
         self._dialogue.append({"role": "user", "content": reply})
         self._trajectory.append(UserMessage(role="user", content=reply))
         reason = next((name for token, name in _USER_TOKENS if token in reply), None)
