@@ -35,6 +35,8 @@ def toy_tasks(n: int = 64) -> Dataset:
 class ToyToolEnv(gym.Env):
     """Say ``keyword`` or call the tool ``tool_name``; up to ``max_turns`` attempts.
 
+    Task ``toy-<i>`` differs only in the prompt's wording; ``reset`` without a task id samples ``i < num_tasks``.
+
     Reward on the last step: ``SECOND_TRY_DISCOUNT ** (t - 1)`` for a hit on attempt ``t``, otherwise
     ``NEAR_MISS_SCALE`` times the longest run of the keyword found in any reply over its length.
     """
@@ -114,8 +116,8 @@ class ToyToolEnv(gym.Env):
 
     def _task_index(self, task_id: Any) -> int:
         prefix, _, number = str(task_id).partition("-")
-        if prefix != "toy" or not number.isdigit() or int(number) >= self.num_tasks:
-            raise ValueError(f"Unknown toy task id {task_id!r}; expected 'toy-<i>' with i < {self.num_tasks}.")
+        if prefix != "toy" or not number.isdigit():
+            raise ValueError(f"Unknown toy task id {task_id!r}; expected 'toy-<i>' (i >= 0).")
         return int(number)
 
     def _info(self) -> dict:

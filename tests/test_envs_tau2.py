@@ -199,6 +199,7 @@ def test_snapshot_db_matches_stock_tau2_after_writes(domain, task_ids):
         for action in domain_data(domain).tasks[task_id].evaluation_criteria.actions:
             assert str(_outcome(ours, action)) == str(_outcome(stock, action))
         assert ours.tools.get_db_hash() == stock.tools.get_db_hash() != pristine
+        assert ours.get_db_hash() == ours.tools.get_db_hash()  # the memoized hash agrees with a full one
     assert domain_data(domain).pristine_db.model_dump() == stock_constructor().tools.db.model_dump()
 
 
@@ -343,6 +344,22 @@ def test_hf_user_with_tiny_local_checkpoint(tmp_path):
     assert obs[1]["role"] == "user" and obs[1]["content"].strip()
     obs, *_ = env.step("What is your name?")
     assert obs[0]["role"] == "user" and isinstance(obs[0]["content"], str)
+
+
+def test_user_simulator_failure_raises_and_ends_the_episode():
+    class Failing(ScriptedUser):
+        def respond(self, dialogue):
+            if len(dialogue) > 2:
+                raise UserSimulatorError("endpoint down")
+            return super().respond(dialogue)
+
+    env = envs.Tau2Env(split="base", user=Failing())
+    env.reset(options={"task_id": "0"})
+    with pytest.raises(UserSimulatorError, match="endpoint down"):
+        env.step("Hello, how can I help?")
+    with pytest.raises(ResetNeeded):
+        env.step("Hello?")
+    assert env.reset(options={"task_id": "0"})[1]["turns"] == 0
 
 
 def test_make_user_rejects_unknown_kind():

@@ -103,12 +103,13 @@ def test_step_after_end_and_unknown_task():
     env.step("order")
     with pytest.raises(ResetNeeded):
         env.step("order")
-    with pytest.raises(ValueError, match="toy-999"):
-        env.reset(options={"task_id": "toy-999"})
+    for bad in ("toy-x", "retail-1"):
+        with pytest.raises(ValueError, match=bad):
+            env.reset(options={"task_id": bad})
 
 
 def test_tasks_dataset_rows_reset():
-    tasks = toy_tasks(8)
+    tasks = toy_tasks(100)
     env = ToyToolEnv(num_tasks=8)
     for row in tasks:
         _, info = env.reset(options=row)
