@@ -1,0 +1,77 @@
+"""Every touch of TRL internals, in one place. Written for TRL 1.16 (`trl>=1.16,<1.17` in pyproject).
+
+The trainer plugs into GRPOTrainer through its public (experimental) `rollout_func` hook, whose output contract is
+`prompt_ids`, `completion_ids`, `logprobs` and the optional per-token `env_mask`, which TRL turns into its `tool_mask`
+(0 = not sampled by the policy, kept out of the loss). What is private, and may move in another TRL minor:
+
+- `GRPOTrainer._generate_and_score_completions(inputs)`: overridden to keep the raw dataset rows (env reset
+  options) for the rollout, since `rollout_func` only receives the prompts;
+- `GRPOTrainer._generate_single_turn(prompt_ids, images, multimodal_fields, num_generations)`: one batched
+  single-turn generate (HF `generate`, continuous batching, or vLLM server/colocate, with weight sync);
+- `GRPOTrainer._tokenizer`, `.eos_token_ids`, `._metrics[mode][name]` (lists averaged at each log);
+- the batch keys `_compute_loss` reads: `prompt_ids`/`prompt_mask` (left-padded), `completion_ids`/
+  `completion_mask` (right-padded), `tool_mask`, `advantages`, `old_per_token_logps`, `ref_per_token_logps`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+TRL_VERSION = "1.16"
+
+
+class GRPOHooks:
+    """Mixin placed before `trl.GRPOTrainer` in the MRO: overrides of its private hooks."""
+
+    def _generate_and_score_completions(self, inputs: list[dict[str, Any]]) -> dict[str, Any]:
+        self._rollout_rows = [dict(row) for row in inputs]
+        # TRL reads `prompt` (for its completion log and the conversational check); rows need not have one. A
+        # string keeps TRL on its plain-decode path, so it never parses a whole multi-turn completion as one reply.
+        proxies = [{**row, "prompt": str(row.get("task_id", i))} for i, row in enumerate(inputs)]
+        return super()._generate_and_score_completions(proxies)
+
+
+def current_rows(trainer) -> list[dict[str, Any]]:
+    """The dataset rows of the batch being generated (set by `GRPOHooks`)."""
+    return trainer._rollout_rows
+
+
+def generate(trainer, prompts: list[list[int]]) -> tuple[list[list[int]], list[list[float]] | None]:
+    """One batched generate of one turn per prompt: `(sampled ids incl. the stop token, sampling logprobs | None)`."""
+    return trainer._generate_single_turn(prompts, None, {}, num_generations=1)
+
+
+def tokenizer(trainer):
+    return trainer._tokenizer
+
+
+def end_of_turn_ids(trainer) -> list[int]:
+    return list(trainer.eos_token_ids)
+
+
+def mode(trainer) -> str:
+    return "train" if trainer.model.training else "eval"
+
+
+def log_metric(trainer, name: str, value: float, mode_: str | None = None) -> None:
+    """Add a value to TRL's metric buffer; it is averaged and sent to `report_to` at the next log."""
+    trainer._metrics[mode_ or mode(trainer)][name].append(float(value))
+
+
+def rollout_output(prompt_ids, completion_ids, env_mask, logprobs, **extra) -> dict[str, Any]:
+    """The dict `rollout_func` must return; `extra` (one value per rollout) is passed to the reward functions."""
+    return {"prompt_ids": prompt_ids, "completion_ids": completion_ids, "logprobs": logprobs, "env_mask": env_mask, **extra}
+
+
+def scored_sequences(batch: dict[str, Any]) -> list[tuple[list[int], list[int]]]:
+    """`(token ids, loss mask)` per row of a batch given to `_compute_loss`, with TRL's padding removed."""
+    out = []
+    loss_mask = batch["completion_mask"] * batch.get("tool_mask", torch.ones_like(batch["completion_mask"]))
+    for p, pm, c, cm, lm in zip(batch["prompt_ids"], batch["prompt_mask"], batch["completion_ids"],
+                                batch["completion_mask"], loss_mask, strict=True):
+        ids = p[pm.bool()].tolist() + c[cm.bool()].tolist()
+        mask = [0] * int(pm.sum()) + lm[cm.bool()].tolist()
+        out.append((ids, [int(m) for m in mask]))
+    return out

@@ -1,0 +1,117 @@
+"""`MultiTurnGRPOConfig`: GRPOConfig plus the multi-turn rollout budgets, the environment, and the episode logging.
+
+The defaults of the inherited loss fields are set to the paper's objective (DESIGN.md, "Trainer"): DAPO token-sum
+normalization, token-level clipped ratio, plain k3 KL without the importance-sampling correction, group-normalized
+advantages, no MoE load-balancing term. It leaves generation settings (temperature, vLLM, ...) to GRPOConfig.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+
+from trl import GRPOConfig
+
+TURN_TRUNCATION_MODES = ("end", "continue")
+
+
+@dataclass
+class MultiTurnGRPOConfig(GRPOConfig):
+    # Budgets. `max_completion_length` (TRL's cap per generate call) is set from `max_new_tokens_per_turn`.
+    max_turns: int = field(
+        default=8,
+        metadata={"help": "Agent turns per episode; an episode still running after this many is truncated."},
+    )
+    max_new_tokens_per_turn: int = field(
+        default=256,
+        metadata={"help": "Tokens the policy may sample in one turn (becomes TRL's `max_completion_length`)."},
+    )
+    max_episode_tokens: int = field(
+        default=4096,
+        metadata={
+            "help": "Cap on an episode's whole token sequence (prompt, sampled and observation tokens); the "
+            "episode is truncated before it would grow past it, which bounds the memory of the update."
+        },
+    )
+    turn_truncation: str = field(
+        default="end",
+        metadata={
+            "help": "What a turn that hits `max_new_tokens_per_turn` without an end-of-turn token does: 'end' "
+            "truncates the episode; 'continue' closes the turn with an (unmasked-from-loss) end-of-turn token and "
+            "sends the text to the env as the action."
+        },
+    )
+    mask_truncated_episodes: bool = field(
+        default=False,
+        metadata={"help": "Give episodes ended by a budget (not by the env or the user) no loss tokens at all."},
+    )
+    success_threshold: float = field(
+        default=1.0,
+        metadata={"help": "An episode whose reward is at least this counts as a success (tau2 pass: 1.0)."},
+    )
+    # Environment.
+    env_id: str | None = field(
+        default=None,
+        metadata={"help": "Gymnasium id used when no `env_factory` is passed, e.g. 'SinkFlex/Tau2Retail-v0'."},
+    )
+    env_kwargs: dict | str | None = field(
+        default=None,
+        metadata={
+            "help": "Keyword arguments for `gymnasium.make(env_id, ...)`: domain, split, user simulator "
+            "(`user='scripted'|'hf'|'openai'` and its settings), the env's own turn limit. A JSON string is accepted."
+        },
+    )
+    env_timeout_s: float | None = field(
+        default=120.0,
+        metadata={
+            "help": "Seconds an env `reset`/`step` may take before its episode ends with reason 'env_timeout' "
+            "(the env is then dropped from the pool). None waits forever."
+        },
+    )
+    env_workers: int = field(
+        default=8,
+        metadata={"help": "Threads that step envs concurrently (user simulators calling an LLM are I/O bound)."},
+    )
+    # Logging.
+    log_episodes_steps: int = field(
+        default=10,
+        metadata={"help": "Write every episode of every N-th step to `output_dir/episodes.jsonl`; 0 disables it."},
+    )
+    reward_window: int = field(
+        default=256,
+        metadata={"help": "Episodes in the rolling mean of raw rewards (the trajectory reward proxy)."},
+    )
+
+    # Inherited fields whose defaults become the paper's objective.
+    loss_type: str = field(default="dapo", metadata={"help": "GRPOConfig.loss_type; 'dapo' is the paper's."})
+    importance_sampling_level: str = field(default="token", metadata={"help": "GRPOConfig field; paper: 'token'."})
+    use_bias_correction_kl: bool = field(default=False, metadata={"help": "GRPOConfig field; paper: False."})
+    scale_rewards: str = field(default="group", metadata={"help": "GRPOConfig field; paper: 'group' (R-mean)/std."})
+    router_aux_loss_coef: float | None = field(
+        default=0.0, metadata={"help": "GRPOConfig field; 0.0 keeps the MoE load-balancing term out (paper)."}
+    )
+    num_generations_eval: int | None = field(
+        default=1, metadata={"help": "GRPOConfig field; 1 makes evaluation the validation reward mean@1."}
+    )
+
+    def __post_init__(self):
+        if isinstance(self.env_kwargs, str):
+            self.env_kwargs = json.loads(self.env_kwargs)
+        self.env_kwargs = dict(self.env_kwargs or {})
+        for name in ("max_turns", "max_new_tokens_per_turn", "max_episode_tokens", "env_workers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.turn_truncation not in TURN_TRUNCATION_MODES:
+            raise ValueError(f"turn_truncation must be one of {TURN_TRUNCATION_MODES}, got {self.turn_truncation!r}")
+        if self.log_episodes_steps < 0 or self.reward_window < 1:
+            raise ValueError("log_episodes_steps must be >= 0 and reward_window >= 1")
+        if self.remove_unused_columns:
+            raise ValueError("remove_unused_columns must be False: whole dataset rows are passed to env.reset().")
+        if self.max_new_tokens_per_turn >= self.max_episode_tokens:
+            raise ValueError(
+                f"max_new_tokens_per_turn ({self.max_new_tokens_per_turn}) must be below max_episode_tokens "
+                f"({self.max_episode_tokens})"
+            )
+        self.max_completion_length = self.max_new_tokens_per_turn
+        super().__post_init__()
+

@@ -1,0 +1,98 @@
+"""Episode metrics (gathered over processes) and the episode JSONL log.
+
+Names logged per generation batch (TRL prefixes `eval_` in evaluation):
+- `episode/reward_mean`, `episode/reward_std`, `episode/success_rate`, `episode/truncated_ratio`,
+  `episode/termination/<reason>` (fraction of episodes);
+- `episode/turns_mean`, `episode/tool_calls_mean`, `episode/invalid_actions_mean` (env counters when the env
+  reports them, else counted from the parsed actions / 0);
+- `tokens/agent_mean` (sampled, loss-carrying), `tokens/context_mean` (prompt + observations + template);
+- the paper's traces: `traces/val_reward_mean@1` (eval batches), `traces/train_score_proxy` (training batch mean of
+  the reward the advantages are computed from) and `traces/trajectory_reward_proxy` (rolling mean of raw episode
+  rewards over the last `reward_window` training episodes).
+Timing (`time/rollout_s`, `time/update_s`) is measured by the trainer. This module does not talk to TRL.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter, deque
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from trainer.episode import Episode
+
+
+def tool_calls(e: Episode) -> list[dict]:
+    return [c for m in e.messages if m.get("role") == "assistant" for c in (m.get("tool_calls") or [])]
+
+
+def episode_numbers(e: Episode, success_threshold: float) -> list[float]:
+    calls = e.counter("tool_calls", default=float(len(tool_calls(e))))
+    return [e.reward, float(e.reward >= success_threshold), float(e.truncated), float(e.turns), calls,
+            e.counter("invalid_actions"), float(e.agent_tokens), float(len(e) - e.agent_tokens)]
+
+
+def episode_record(e: Episode, step: int, mode: str, process_index: int) -> dict[str, Any]:
+    """One JSONL line: the whole episode (messages with tool calls), its reward breakdown and why it ended."""
+    return {
+        "step": step, "mode": mode, "process_index": process_index, "row": e.row, "reward": e.reward,
+        "termination_reason": e.reason, "env_termination_reason": e.info.get("termination_reason"),
+        "error": e.error, "turns": e.turns, "tool_calls": tool_calls(e), "reward_info": e.info.get("reward_info"),
+        "invalid_actions": e.info.get("invalid_actions"), "prompt_tokens": len(e.prompt_ids),
+        "agent_tokens": e.agent_tokens, "context_tokens": len(e) - e.agent_tokens, "messages": e.messages,
+    }
+
+
+class EpisodeMetrics:
+    """Turns a batch of (process-local) episodes into global scalar metrics; keeps the rolling reward window."""
+
+    NUMBERS = ("reward", "success", "truncated", "turns", "tool_calls", "invalid_actions", "agent", "context")
+
+    def __init__(self, accelerator, success_threshold: float, reward_window: int):
+        self.accelerator, self.success_threshold = accelerator, success_threshold
+        self.window: deque[float] = deque(maxlen=reward_window)
+
+    def compute(self, episodes: list[Episode], mode: str) -> dict[str, float]:
+        local = torch.tensor([episode_numbers(e, self.success_threshold) for e in episodes], dtype=torch.float64)
+        table = self.accelerator.gather(local.to(self.accelerator.device)).cpu()
+        col = dict(zip(self.NUMBERS, table.T, strict=True))
+        reward = col["reward"]
+        out = {
+            "episode/reward_mean": reward.mean().item(),
+            "episode/reward_std": reward.std().item() if reward.numel() > 1 else 0.0,
+            "episode/success_rate": col["success"].mean().item(),
+            "episode/truncated_ratio": col["truncated"].mean().item(),
+            "episode/turns_mean": col["turns"].mean().item(),
+            "episode/tool_calls_mean": col["tool_calls"].mean().item(),
+            "episode/invalid_actions_mean": col["invalid_actions"].mean().item(),
+            "tokens/agent_mean": col["agent"].mean().item(),
+            "tokens/context_mean": col["context"].mean().item(),
+        }
+        reasons = Counter(self._gather_objects([e.reason for e in episodes]))
+        out.update({f"episode/termination/{r}": n / len(reward) for r, n in sorted(reasons.items())})
+        if mode == "train":
+            self.window.extend(reward.tolist())
+            out["traces/train_score_proxy"] = out["episode/reward_mean"]
+            out["traces/trajectory_reward_proxy"] = sum(self.window) / len(self.window)
+        else:
+            out["traces/val_reward_mean@1"] = out["episode/reward_mean"]
+        return out
+
+    def _gather_objects(self, values: list) -> list:
+        if self.accelerator.num_processes == 1:
+            return list(values)
+        from accelerate.utils import gather_object
+
+        return gather_object(values)
+
+    def write_jsonl(self, path: Path, episodes: list[Episode], step: int, mode: str) -> None:
+        """Gather every process's episodes and append them to `path` from the main process (a collective call)."""
+        index = self.accelerator.process_index
+        records = self._gather_objects([episode_record(e, step, mode, index) for e in episodes])
+        if self.accelerator.is_main_process:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with path.open("a", encoding="utf-8") as f:
+                for r in records:
+                    f.write(json.dumps(r, default=str, ensure_ascii=False) + "\n")

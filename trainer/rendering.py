@@ -1,0 +1,86 @@
+"""Token-in, token-out chat rendering: prompt ids at reset, observation suffix ids after each action, and parsing of
+sampled ids into an assistant action.
+
+Sampled ids are never decoded and re-encoded into the history. An observation is rendered as the chat-template
+suffix that follows an assistant turn: render `[stub user, stub assistant]` and `[... + new messages]` and keep the
+ids after the stub's end-of-turn token (the same trick as TRL's tool loop, generalized to user and system messages).
+This needs a prefix-preserving template; templates that are not (Qwen3 thinking, gpt-oss) are swapped for TRL's
+training template. Parsing goes through `trl.chat_template_utils.parse_response` with the tokenizer's response
+template, set by `add_response_schema` for the known families. Nothing here generates or steps an env.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from trl.chat_template_utils import (
+    add_response_schema,
+    get_training_chat_template,
+    is_chat_template_prefix_preserving,
+    parse_response,
+)
+
+_STUB_USER = {"role": "user", "content": "stub"}
+
+
+class RenderError(ValueError):
+    """The chat template cannot render an observation as a suffix of the episode so far."""
+
+
+class ChatRenderer:
+    """Renders and parses chat turns as token ids for one tokenizer (and its chat template)."""
+
+    def __init__(self, tokenizer, end_of_turn_ids: list[int], chat_template_kwargs: dict | None = None):
+        self.tokenizer = tokenizer
+        self.end_of_turn_ids = list(end_of_turn_ids)
+        self.kwargs = dict(chat_template_kwargs or {})
+        if getattr(tokenizer, "response_template", None) is None and getattr(tokenizer, "response_schema", None) is None:
+            try:
+                add_response_schema(tokenizer)
+            except ValueError:
+                pass  # unknown template: parse_response falls back to plain-text actions
+        self.chat_template = None if is_chat_template_prefix_preserving(tokenizer) else get_training_chat_template(tokenizer)
+
+    def _ids(self, messages: list[dict], tools: list[dict] | None, add_generation_prompt: bool) -> list[int]:
+        ids = self.tokenizer.apply_chat_template(
+            messages,
+            tools=tools or None,  # `or None`: some templates render tool boilerplate for tools=[]
+            chat_template=self.chat_template,
+            add_generation_prompt=add_generation_prompt,
+            tokenize=True,
+            return_dict=False,
+            **self.kwargs,
+        )
+        return list(ids["input_ids"] if isinstance(ids, dict) else ids)
+
+    def prompt_ids(self, messages: list[dict], tools: list[dict] | None) -> list[int]:
+        """The first prompt: the reset observation rendered with the tools and the generation prompt."""
+        return self._ids(messages, tools, add_generation_prompt=True)
+
+    def observation_ids(self, messages: list[dict], tools: list[dict] | None) -> tuple[int, list[int]]:
+        """`(end_of_turn_id, suffix_ids)` for observation `messages` following an assistant turn.
+
+        `end_of_turn_id` is the token that closes the assistant turn in this template (the caller appends it when the
+        sampled turn was cut before emitting one); `suffix_ids` follow it, generation prompt included.
+        """
+        names = [m.get("name") or "tool" for m in messages if m.get("role") == "tool"]
+        stub = {"role": "assistant", "content": "" if names else "stub"}
+        if names:  # some templates (gpt-oss) derive a tool response's header from the preceding call
+            stub["tool_calls"] = [{"type": "function", "function": {"name": n, "arguments": {}}} for n in names]
+        prefix = self._ids([_STUB_USER, stub], tools, add_generation_prompt=False)
+        full = self._ids([_STUB_USER, stub, *messages], tools, add_generation_prompt=True)
+        ends = [i for i, t in enumerate(prefix) if t in self.end_of_turn_ids]
+        if not ends:
+            raise RenderError("the chat template closes an assistant turn with none of the end-of-turn tokens")
+        prefix = prefix[: ends[-1] + 1]
+        if full[: len(prefix)] != prefix:
+            raise RenderError("the chat template is not prefix-preserving for this observation")
+        return prefix[-1], full[len(prefix) :]
+
+    def parse(self, ids: list[int], prefix: list[int], tools: list[dict] | None) -> dict[str, Any]:
+        """Sampled `ids` (after `prefix`) as an assistant message; unparsable tool calls come back as plain text."""
+        message = parse_response(self.tokenizer, ids, prefix=prefix, tools=tools or None)
+        message = {"role": "assistant", **message}
+        if not message.get("tool_calls"):
+            message.pop("tool_calls", None)
+        return message

@@ -1,0 +1,181 @@
+"""The rollout worker: runs one batch of episodes against pooled Gymnasium envs, one batched generate per turn.
+
+Per turn: every live episode's token ids go to one generate call; each reply is appended as sampled ids (never
+re-tokenized), parsed into an action, and stepped in its env (concurrently, with a timeout); each observation is
+appended as rendered suffix ids. Budgets (turns, tokens per turn, tokens per episode) end episodes. Every process
+makes the same number of generate calls with the same number of prompts (the largest live count over processes,
+filled with a throwaway prompt), since vLLM server mode slices results by rank and DDP/FSDP/ZeRO-3 forwards are
+collective. Anything an env or the model does wrong ends that episode with reward 0 and a reason; it never raises.
+This module does not compute rewards' advantages, losses or metrics.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import torch
+
+from trainer.episode import COMPLETE, Episode
+from trainer.rendering import ChatRenderer, RenderError
+
+logger = logging.getLogger(__name__)
+
+GenerateFn = Callable[[list[list[int]]], tuple[list[list[int]], list[list[float]] | None]]
+OBSERVATION_ROLES = ("system", "user", "tool")
+
+
+def observation_error(observation: Any) -> str | None:
+    """Why `observation` is not a list of chat messages (None if it is one)."""
+    if not isinstance(observation, list):
+        return f"observation is a {type(observation).__name__}, not a list of messages"
+    for m in observation:
+        if not isinstance(m, dict) or m.get("role") not in OBSERVATION_ROLES or not isinstance(m.get("content"), str):
+            return f"malformed message {str(m)[:200]!r}"
+    return None
+
+
+def call_all(calls: list[Callable[[], Any]], timeout: float | None, workers: int) -> list[tuple[str, Any]]:
+    """Run `calls` in daemon threads, `workers` at a time: `("ok", value) | ("error", exc) | ("timeout", None)`.
+
+    Daemon threads, not an executor: a call that never returns must not block interpreter exit either.
+    """
+    results: list[tuple[str, Any]] = [("timeout", None)] * len(calls)
+
+    def run(i: int, fn: Callable[[], Any]) -> None:
+        try:
+            results[i] = ("ok", fn())
+        except Exception as exc:  # noqa: BLE001 - any env failure ends only its episode
+            results[i] = ("error", exc)
+
+    for start in range(0, len(calls), workers):
+        threads = [threading.Thread(target=run, args=(i, calls[i]), daemon=True)
+                   for i in range(start, min(start + workers, len(calls)))]
+        deadline = None if timeout is None else time.monotonic() + timeout
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
+    return results
+
+
+class RolloutWorker:
+    """Owns the env pool and the agent loop. `generate` is the trainer's batched single-turn generate."""
+
+    def __init__(self, env_factory: Callable[[], Any], renderer: ChatRenderer, generate: GenerateFn, args,
+                 accelerator=None, first_env: Any = None):
+        self.env_factory, self.renderer, self.generate, self.args = env_factory, renderer, generate, args
+        self.accelerator = accelerator
+        self.pool: list[Any] = [first_env] if first_env is not None else []
+        self.generate_calls = 0  # per process; equal on every process by construction (tests check it)
+        self.padded_prompts = 0
+        self._seed = args.seed * 1_000_003 + (accelerator.process_index if accelerator else 0) * 7919
+
+    def run(self, rows: list[dict[str, Any]]) -> list[Episode]:
+        episodes = [Episode(row=dict(row)) for row in rows]
+        while len(self.pool) < len(rows):
+            self.pool.append(self.env_factory())
+        envs = self.pool[: len(rows)]
+        self._reset(episodes, envs)
+        while (n := self._global_max(sum(not e.done for e in episodes))) > 0:
+            live = [(e, env) for e, env in zip(episodes, envs, strict=True) if not e.done]
+            actions = self._sample_turn([e for e, _ in live], n, episodes)
+            self._step([(e, env, a) for (e, env), a in zip(live, actions, strict=True) if not e.done])
+        broken = {id(env) for e, env in zip(episodes, envs, strict=True) if e.reason in ("env_timeout", "env_error")}
+        self.pool = [env for env in self.pool if id(env) not in broken]  # replaced by fresh ones next batch
+        return episodes
+
+    def _global_max(self, n: int) -> int:
+        if self.accelerator is None or self.accelerator.num_processes == 1:
+            return n
+        return int(self.accelerator.gather(torch.tensor([n], device=self.accelerator.device)).max().item())
+
+    def _reset(self, episodes: list[Episode], envs: list[Any]) -> None:
+        calls = []
+        for e, env in zip(episodes, envs, strict=True):
+            self._seed += 1
+            calls.append(lambda env=env, e=e, seed=self._seed: env.reset(seed=seed, options=e.row))
+        for e, (status, value) in zip(episodes, call_all(calls, self.args.env_timeout_s, self.args.env_workers),
+                                      strict=True):
+            if status != "ok":
+                e.prompt_ids = self.renderer.end_of_turn_ids[:1]
+                e.finish(f"env_{status}", error=f"reset: {value!r}")
+                continue
+            observation, info = value if isinstance(value, tuple) and len(value) == 2 else (value, {})
+            e.info = info if isinstance(info, dict) else {}
+            e.tools = e.info.get("tools")
+            if (problem := observation_error(observation)) is not None:
+                e.prompt_ids = self.renderer.end_of_turn_ids[:1]
+                e.finish("malformed_observation", error=f"reset: {problem}")
+                continue
+            e.messages = list(observation)
+            e.prompt_ids = self.renderer.prompt_ids(e.messages, e.tools)
+            if len(e) >= self.args.max_episode_tokens:
+                e.finish("max_episode_tokens", error="the reset observation alone fills the token budget")
+
+    def _sample_turn(self, live: list[Episode], n: int, episodes: list[Episode]) -> list[dict | None]:
+        """One generate call for `live` padded to `n` prompts; returns each episode's action (None if it ended)."""
+        filler = min((e.prompt_ids for e in episodes), key=len)
+        prompts = [e.token_ids for e in live] + [filler] * (n - len(live))
+        self.generate_calls += 1
+        self.padded_prompts += n - len(live)
+        ids, logprobs = self.generate(prompts)
+        return [self._take_reply(e, list(ids[i]), None if logprobs is None else list(logprobs[i]))
+                for i, e in enumerate(live)]
+
+    def _take_reply(self, e: Episode, ids: list[int], logprobs: list[float] | None) -> dict | None:
+        prefix = e.token_ids
+        room = self.args.max_episode_tokens - len(e)
+        if len(ids) > room:
+            e.add_sampled(ids[:room], None if logprobs is None else logprobs[:room])
+            e.finish("max_episode_tokens")
+            return None
+        e.add_sampled(ids, logprobs)
+        e.closed = bool(ids) and ids[-1] in self.renderer.end_of_turn_ids
+        if not e.closed and self.args.turn_truncation == "end":
+            e.finish("max_new_tokens_per_turn")
+            return None
+        try:
+            action = self.renderer.parse(ids, prefix=prefix, tools=e.tools)
+        except Exception as exc:  # noqa: BLE001 - a reply the parser chokes on is sent as plain text
+            logger.debug("parse_response failed (%r); sending the decoded text", exc)
+            action = {"role": "assistant", "content": self.renderer.tokenizer.decode(ids, skip_special_tokens=True)}
+        e.messages.append(action)
+        return action
+
+    def _step(self, batch: list[tuple[Episode, Any, dict]]) -> None:
+        calls = [lambda env=env, a=a: env.step(a) for _, env, a in batch]
+        results = call_all(calls, self.args.env_timeout_s, self.args.env_workers)
+        for (e, _, _), (status, value) in zip(batch, results, strict=True):
+            if status != "ok":
+                e.finish(f"env_{status}", error=f"step: {value!r}")
+            elif not (isinstance(value, tuple) and len(value) == 5):
+                e.finish("malformed_observation", error=f"step returned {str(value)[:200]!r}")
+            else:
+                self._take_observation(e, *value)
+
+    def _take_observation(self, e: Episode, observation, reward, terminated, truncated, info) -> None:
+        e.info = info if isinstance(info, dict) else {}
+        if (problem := observation_error(observation)) is not None:
+            e.finish("malformed_observation", error=f"step: {problem}")
+            return
+        e.messages += observation
+        if terminated or truncated:
+            e.finish(COMPLETE if terminated else "env_truncated", reward)
+            return
+        if e.turns >= self.args.max_turns:
+            e.finish("max_turns")
+            return
+        try:
+            end_of_turn, suffix = self.renderer.observation_ids(observation, e.tools)
+        except (RenderError, Exception) as exc:  # noqa: BLE001 - a template failure ends only this episode
+            e.finish("render_error", error=repr(exc))
+            return
+        closer = [] if e.closed else [end_of_turn]
+        if len(e) + len(closer) + len(suffix) + 1 > self.args.max_episode_tokens:
+            e.finish("max_episode_tokens")
+            return
+        e.add_context(closer + suffix)

@@ -1,0 +1,122 @@
+"""`MultiTurnGRPOTrainer`: GRPO on multi-turn, dual-control episodes from Gymnasium envs, no reward function needed.
+
+GRPOTrainer keeps everything after generation: reference/old logprobs, group-normalized advantages, the clipped
+loss, vLLM weight sync, logging. This class replaces generation with the rollout worker through TRL's
+`rollout_func` (the env's final reward reaches TRL as the one reward function, `env_reward`; the per-token
+`env_mask` keeps env and template tokens out of the loss), and adds episode metrics, timing and the episode JSONL.
+TRL internals are reached only through `trainer/adapter.py`. It does not implement a new loss.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+from datasets import Dataset, IterableDataset
+from trl import GRPOTrainer
+
+from trainer import adapter
+from trainer.config import MultiTurnGRPOConfig
+from trainer.episode import Episode
+from trainer.metrics import EpisodeMetrics
+from trainer.rendering import ChatRenderer
+from trainer.rollout import RolloutWorker
+
+EPISODES_FILE = "episodes.jsonl"
+
+
+def env_reward(prompts, completions, env_reward, **kwargs) -> list[float]:
+    """The environment's episode reward, passed through from the rollout (TRL logs it as `rewards/env_reward`)."""
+    return [float(r) for r in env_reward]
+
+
+def _check_dataset(name: str, dataset) -> None:
+    if dataset is None:
+        return
+    if isinstance(dataset, dict):
+        for key, value in dataset.items():
+            _check_dataset(f"{name}[{key!r}]", value)
+        return
+    if not isinstance(dataset, (Dataset, IterableDataset)):
+        raise TypeError(f"{name} must be a datasets.Dataset or IterableDataset, got {type(dataset).__name__}")
+    if isinstance(dataset, Dataset) and len(dataset) == 0:
+        raise ValueError(f"{name} is empty: it needs at least one row (each row is passed to env.reset as options)")
+
+
+class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
+    """GRPO over environment episodes. Each dataset row is one task; each group of G rollouts shares one task.
+
+    Args:
+        model: model id/path, `PreTrainedModel` or `PeftModel` (as for `GRPOTrainer`).
+        args: a `MultiTurnGRPOConfig`.
+        env_factory: zero-argument callable returning a Gymnasium env following the environment protocol
+            (DESIGN.md); one env per concurrent rollout, pooled and reset between batches. If None,
+            `gymnasium.make(args.env_id, **args.env_kwargs)`.
+        train_dataset / eval_dataset: rows passed to `env.reset(options=row)` (e.g. a `task_id` column).
+        processing_class, callbacks, optimizers, peft_config: as for `GRPOTrainer`.
+    """
+
+    def __init__(self, model, args: MultiTurnGRPOConfig | None = None, env_factory: Callable[[], Any] | None = None,
+                 train_dataset=None, eval_dataset=None, processing_class=None, callbacks=None,
+                 optimizers=(None, None), peft_config=None):
+        args = args if args is not None else MultiTurnGRPOConfig(output_dir="multiturn-grpo")
+        if not isinstance(args, MultiTurnGRPOConfig):
+            raise TypeError(f"args must be a MultiTurnGRPOConfig, got {type(args).__name__}")
+        if env_factory is None and args.env_id is None:
+            raise ValueError("Pass env_factory, or set args.env_id to a registered Gymnasium id")
+        if train_dataset is None:
+            raise ValueError("train_dataset is required: its rows are the tasks passed to env.reset(options=row)")
+        _check_dataset("train_dataset", train_dataset)
+        _check_dataset("eval_dataset", eval_dataset)
+        self.env_factory = env_factory or functools.partial(gymnasium.make, args.env_id, **args.env_kwargs)
+        first_env = self.env_factory()  # fail fast on a broken factory; seeds the pool
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*'rollout_func'.*experimental", category=UserWarning)
+            super().__init__(model, reward_funcs=[env_reward], args=args, train_dataset=train_dataset,
+                             eval_dataset=eval_dataset, processing_class=processing_class, callbacks=callbacks,
+                             optimizers=optimizers, peft_config=peft_config, rollout_func=self._rollout)
+        self.renderer = ChatRenderer(adapter.tokenizer(self), adapter.end_of_turn_ids(self), args.chat_template_kwargs)
+        self.rollout_worker = RolloutWorker(self.env_factory, self.renderer, functools.partial(adapter.generate, self),
+                                            args, self.accelerator, first_env=first_env)
+        self.episode_metrics = EpisodeMetrics(self.accelerator, args.success_threshold, args.reward_window)
+        self.episodes_path = Path(args.output_dir) / EPISODES_FILE
+        self.last_episodes: list[Episode] = []
+        self._rollout_seconds = 0.0
+
+    def _rollout(self, prompts: list, trainer: GRPOTrainer) -> dict[str, Any]:
+        """TRL's `rollout_func`: run the batch's episodes and hand TRL their tokens, masks and rewards."""
+        start = time.perf_counter()
+        episodes = self.rollout_worker.run(adapter.current_rows(self))
+        seconds = time.perf_counter() - start
+        self._rollout_seconds += seconds
+        self.last_episodes = episodes
+        self._log_episodes(episodes, seconds)
+        masked = self.args.mask_truncated_episodes
+        return adapter.rollout_output(
+            prompt_ids=[e.prompt_ids for e in episodes],
+            completion_ids=[e.completion_ids for e in episodes],
+            env_mask=[[0] * len(e.env_mask) if masked and e.truncated else e.env_mask for e in episodes],
+            logprobs=[e.logprobs for e in episodes] if self.args.use_vllm else None,
+            env_reward=[e.reward for e in episodes],
+        )
+
+    def _log_episodes(self, episodes: list[Episode], rollout_seconds: float) -> None:
+        mode = adapter.mode(self)
+        for name, value in self.episode_metrics.compute(episodes, mode).items():
+            adapter.log_metric(self, name, value, mode)
+        adapter.log_metric(self, "time/rollout_s", rollout_seconds, mode)
+        step, every = self.state.global_step, self.args.log_episodes_steps
+        if every and step % every == 0:
+            self.episode_metrics.write_jsonl(self.episodes_path, episodes, step, mode)
+
+    def training_step(self, model, inputs, num_items_in_batch=None):
+        """Times the update: the step's wall time minus the rollout that `_prepare_inputs` ran inside it."""
+        self._rollout_seconds, start = 0.0, time.perf_counter()
+        loss = super().training_step(model, inputs, num_items_in_batch)
+        adapter.log_metric(self, "time/update_s", time.perf_counter() - start - self._rollout_seconds, "train")
+        return loss
