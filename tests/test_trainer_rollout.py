@@ -1,0 +1,207 @@
+"""Rollout worker without a trainer: token-in/token-out, loss mask, budgets, dual control, bad envs and bad models.
+
+The policy is scripted (fixed reply ids per turn), so every expectation is computed independently: the chat
+template renders the whole conversation as text, and the sampled ids must sit, verbatim, under mask 1.
+"""
+
+import time
+
+import gymnasium as gym
+import pytest
+from transformers import AutoTokenizer
+
+from envs import ToyToolEnv
+from trainer import MultiTurnGRPOConfig
+from trainer.rendering import ChatRenderer
+from trainer.rollout import RolloutWorker
+
+CALL = '<tool_call>\n{"name": "lookup", "arguments": {"query": "capital"}}\n</tool_call><|im_end|>'
+
+
+class DualControlEnv(gym.Env):
+    """A user who answers every text reply and stops after `user_turns` of them; tool calls get a tool result."""
+
+    def __init__(self, user_turns=2, reward=1.0):
+        self.user_turns, self.reward = user_turns, reward
+
+    def reset(self, *, seed=None, options=None):
+        self.replies = 0
+        self.calls = 0
+        return [{"role": "system", "content": "Be brief."}, {"role": "user", "content": "Hi, I need help."}], {
+            "tools": ToyToolEnv()._tools}
+
+    def step(self, action):
+        if action.get("tool_calls"):
+            self.calls += 1
+            return [{"role": "tool", "name": "lookup", "content": "42"}], 0.0, False, False, {"tool_calls": self.calls}
+        self.replies += 1
+        if self.replies >= self.user_turns:
+            return [{"role": "user", "content": "Thanks! ###STOP###"}], self.reward, True, False, {"tool_calls": self.calls}
+        return [{"role": "user", "content": f"And then? ({self.replies})"}], 0.0, False, False, {}
+
+
+class RaisingEnv(DualControlEnv):
+    def step(self, action):
+        raise RuntimeError("simulator crashed")
+
+
+class MalformedEnv(DualControlEnv):
+    def step(self, action):
+        return {"role": "user", "content": "not a list"}, 0.0, False, False, {}
+
+
+class NeverEndingEnv(DualControlEnv):
+    def step(self, action):
+        return [{"role": "user", "content": "go on"}], 0.0, False, False, {}
+
+
+class HangingEnv(DualControlEnv):
+    def step(self, action):
+        time.sleep(30)
+
+
+class ScriptedPolicy:
+    """Returns `replies[k]` (text -> ids) for every prompt of the k-th generate call."""
+
+    def __init__(self, tokenizer, replies):
+        self.replies = [tokenizer(r, add_special_tokens=False)["input_ids"] for r in replies]
+        self.calls, self.prompts = 0, []
+
+    def __call__(self, prompts):
+        self.prompts.append([list(p) for p in prompts])
+        reply = self.replies[min(self.calls, len(self.replies) - 1)]
+        self.calls += 1
+        return [list(reply) for _ in prompts], None
+
+
+@pytest.fixture(scope="module")
+def tokenizer(tiny_checkpoint):
+    return AutoTokenizer.from_pretrained(tiny_checkpoint())
+
+
+def make_worker(tokenizer, env_cls, replies, tmp_path, **overrides):
+    settings = {"max_turns": 8, "max_new_tokens_per_turn": 64, "max_episode_tokens": 2048, "env_timeout_s": 5.0}
+    settings.update(overrides)
+    args = MultiTurnGRPOConfig(output_dir=str(tmp_path), report_to=[], use_cpu=True, per_device_train_batch_size=2,
+                               num_generations=2, **settings)
+    renderer = ChatRenderer(tokenizer, [tokenizer.eos_token_id])
+    policy = ScriptedPolicy(tokenizer, replies)
+    return RolloutWorker(env_cls, renderer, policy, args), policy
+
+
+def test_tool_call_then_user_turns_token_in_token_out(tokenizer, tmp_path):
+    replies = [CALL, "The answer is 42.<|im_end|>", "Anything else?<|im_end|>"]
+    worker, policy = make_worker(tokenizer, DualControlEnv, replies, tmp_path)
+    (e,) = worker.run([{"task_id": "t0"}])
+    # A text reply without a tool call does not end the episode: the simulated user answers (dual control).
+    assert (e.reason, e.reward, e.turns) == ("complete", 1.0, 3)
+    assert [m["role"] for m in e.messages] == ["system", "user", "assistant", "tool", "assistant", "user",
+                                               "assistant", "user"]
+    assert e.messages[2]["tool_calls"][0]["function"] == {"name": "lookup", "arguments": {"query": "capital"}}
+    # Each turn's prompt is exactly the previous sequence: nothing is re-tokenized between turns.
+    for k in range(1, 3):
+        before = policy.prompts[k - 1][0] + policy.replies[k - 1]
+        assert policy.prompts[k][0][: len(before)] == before
+    assert e.token_ids[: len(policy.prompts[2][0])] == policy.prompts[2][0]
+    # Text level: the token sequence decodes to the chat template's rendering of the conversation (final user stop
+    # excluded: nothing is generated after it).
+    rendered = tokenizer.apply_chat_template(e.messages[:-1], tools=e.tools, tokenize=False)
+    assert tokenizer.decode(e.token_ids) == rendered.removesuffix("\n")
+
+
+def test_loss_mask_covers_exactly_the_sampled_ids(tokenizer, tmp_path):
+    replies = [CALL, "The answer is 42.<|im_end|>", "Bye.<|im_end|>"]
+    worker, policy = make_worker(tokenizer, DualControlEnv, replies, tmp_path)
+    (e,) = worker.run([{"task_id": "t0"}])
+    assert len(e.completion_ids) == len(e.env_mask) == len(e.logprobs)
+    sampled = [t for t, m in zip(e.completion_ids, e.env_mask, strict=True) if m]
+    assert sampled == policy.replies[0] + policy.replies[1] + policy.replies[2]
+    # Runs of mask 1 are the three replies, in order; everything between them is context.
+    runs, current = [], []
+    for t, m in zip(e.completion_ids, e.env_mask, strict=True):
+        if m:
+            current.append(t)
+        elif current:
+            runs, current = [*runs, current], []
+    runs.append(current)
+    assert runs == policy.replies
+    context = tokenizer.decode([t for t, m in zip(e.completion_ids, e.env_mask, strict=True) if not m])
+    assert "<tool_response>\n42\n</tool_response>" in context and "And then? (1)" in context
+    assert "<|im_start|>assistant" in context and "<|im_start|>user" in context  # template tokens are context
+
+
+def test_turn_budget_and_user_stop_are_told_apart(tokenizer, tmp_path):
+    worker, _ = make_worker(tokenizer, NeverEndingEnv, ["ok<|im_end|>"], tmp_path, max_turns=3)
+    (e,) = worker.run([{"task_id": "t"}])
+    assert (e.reason, e.turns, e.reward, e.truncated) == ("max_turns", 3, 0.0, True)
+    worker, _ = make_worker(tokenizer, lambda: DualControlEnv(user_turns=1), ["ok<|im_end|>"], tmp_path)
+    (e,) = worker.run([{"task_id": "t"}])
+    assert (e.reason, e.truncated) == ("complete", False)
+
+
+def test_episode_token_budget_bounds_the_sequence(tokenizer, tmp_path):
+    worker, _ = make_worker(tokenizer, NeverEndingEnv, ["word " * 20 + "<|im_end|>"], tmp_path,
+                            max_turns=50, max_episode_tokens=400, max_new_tokens_per_turn=32)
+    (e,) = worker.run([{"task_id": "t"}])
+    assert e.reason == "max_episode_tokens" and len(e) <= 400 and e.turns > 1
+
+
+def test_model_that_never_emits_eos(tokenizer, tmp_path):
+    worker, _ = make_worker(tokenizer, DualControlEnv, ["no end of turn here"], tmp_path)
+    (e,) = worker.run([{"task_id": "t"}])
+    assert (e.reason, e.reward, e.turns) == ("max_new_tokens_per_turn", 0.0, 1)
+    # "continue": the turn is closed with an end-of-turn token that carries no loss, and the text is the action.
+    worker, _ = make_worker(tokenizer, DualControlEnv, ["no end of turn here"], tmp_path, turn_truncation="continue")
+    (e,) = worker.run([{"task_id": "t"}])
+    assert (e.reason, e.reward, e.turns) == ("complete", 1.0, 2)
+    first = len(worker.renderer.tokenizer("no end of turn here", add_special_tokens=False)["input_ids"])
+    assert e.completion_ids[first] == tokenizer.eos_token_id and e.env_mask[first] == 0
+
+
+def test_unparsable_action_is_sent_as_text(tokenizer, tmp_path):
+    worker, _ = make_worker(tokenizer, DualControlEnv, ['<tool_call>\n{"name": broken\n</tool_call><|im_end|>'],
+                            tmp_path)
+    (e,) = worker.run([{"task_id": "t"}])
+    assert e.reason == "complete" and "tool_calls" not in e.messages[2] and "broken" in e.messages[2]["content"]
+
+
+@pytest.mark.parametrize(("env_cls", "reason"), [(RaisingEnv, "env_error"), (MalformedEnv, "malformed_observation"),
+                                                  (HangingEnv, "env_timeout")])
+def test_bad_env_ends_the_episode_with_reward_zero(tokenizer, tmp_path, env_cls, reason):
+    worker, _ = make_worker(tokenizer, env_cls, ["hi<|im_end|>"], tmp_path, env_timeout_s=0.5)
+    start = time.monotonic()
+    episodes = worker.run([{"task_id": "a"}, {"task_id": "b"}])
+    assert time.monotonic() - start < 10
+    assert [(e.reason, e.reward) for e in episodes] == [(reason, 0.0)] * 2
+    assert all(e.error for e in episodes) and all(e.completion_ids for e in episodes)
+    if reason in ("env_error", "env_timeout"):
+        assert worker.pool == []  # broken envs are not reused
+
+
+def test_reset_failure_and_invalid_reward(tokenizer, tmp_path):
+    class BadReset(DualControlEnv):
+        def reset(self, **kwargs):
+            raise KeyError("no such task")
+
+    worker, _ = make_worker(tokenizer, BadReset, ["hi<|im_end|>"], tmp_path)
+    (e,) = worker.run([{"task_id": "missing"}])
+    assert e.reason == "env_error" and "no such task" in e.error and e.completion_ids and not any(e.env_mask)
+    worker, _ = make_worker(tokenizer, lambda: DualControlEnv(user_turns=1, reward=float("nan")), ["hi<|im_end|>"],
+                            tmp_path)
+    (e,) = worker.run([{"task_id": "t"}])
+    assert e.reward == 0.0 and "invalid reward" in e.error
+
+
+def test_envs_are_pooled_and_rows_reach_reset(tokenizer, tmp_path):
+    seen = []
+
+    class Recording(DualControlEnv):
+        def reset(self, *, seed=None, options=None):
+            seen.append((id(self), dict(options)))
+            return super().reset(seed=seed, options=options)
+
+    worker, _ = make_worker(tokenizer, lambda: Recording(user_turns=1), ["hi<|im_end|>"], tmp_path)
+    worker.run([{"task_id": "a", "extra": 1}, {"task_id": "b"}])
+    worker.run([{"task_id": "c"}, {"task_id": "d"}])
+    assert [o for _, o in seen] == [{"task_id": "a", "extra": 1}, {"task_id": "b"}, {"task_id": "c"}, {"task_id": "d"}]
+    assert len({i for i, _ in seen}) == 2  # two envs, reset again for the second batch
