@@ -136,7 +136,7 @@ def _parse_tool_call(raw: Any, default_id: str) -> ToolCallRequest:
             arguments = json.loads(arguments) if arguments.strip() else {}
         except json.JSONDecodeError as exc:
             return ToolCallRequest(call_id, name, error=f"Error: arguments of '{name}' are not valid JSON: {exc}.")
-    if not isinstance(arguments, dict):
+    if not isinstance(arguments, dict) or not all(isinstance(key, str) for key in arguments):
         return ToolCallRequest(call_id, name, error=f"Error: arguments of '{name}' must be a JSON object.")
     return ToolCallRequest(call_id, name, arguments)
 

@@ -227,6 +227,7 @@ def test_two_envs_on_the_same_task_share_nothing():
     "action, fragment",
     [
         (_call("get_order_details", '{"order_id": "#W2378156"'), "not valid JSON"),
+        (_call("get_order_details", "[1, 2]"), "must be a JSON object"),
         (_call("no_such_tool", {}), "not found"),
         (_call("get_order_details", {}), "missing 1 required positional argument"),
         (_call("get_order_details", {"order_id": 2378156}), "Error: Order not found"),
