@@ -28,6 +28,7 @@ DOMAINS = ("retail", "airline", "mock")
 GRADING_DOMAIN_PREFIX = "sinkflex_"
 _HASH_CACHE_SIZE = 8192
 _HASH_CACHE_LOCK = threading.Lock()
+_REGISTER_LOCK = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -237,7 +238,8 @@ def fresh_environment(domain: str, solo_mode: bool = False) -> SnapshotEnvironme
 def grading_domain(domain: str) -> str:
     """Name under which tau2's evaluator finds ``fresh_environment`` for ``domain`` in tau2's registry."""
     name = GRADING_DOMAIN_PREFIX + domain
-    if name not in registry.get_domains():
-        domain_data(domain)  # validate the domain before registering anything
-        registry.register_domain(functools.partial(fresh_environment, domain), name)
+    with _REGISTER_LOCK:  # envs may be built in threads; tau2's registry refuses a second registration
+        if name not in registry.get_domains():
+            domain_data(domain)  # validate the domain before registering anything
+            registry.register_domain(functools.partial(fresh_environment, domain), name)
     return name

@@ -155,6 +155,19 @@ def test_oracle_scores_one_on_other_domains(domain):
     assert rewards and all(r == 1.0 for r in rewards.values()), rewards
 
 
+def test_envs_stepped_in_threads_stay_independent():
+    # The trainer steps envs concurrently in threads; shared snapshot records and the hash memo must hold up.
+    from concurrent.futures import ThreadPoolExecutor
+
+    def play(task_id):
+        env = envs.Tau2Env(split="base", max_turns=60)  # built in the thread, like a pooled env factory
+        return _run(env, task_id, _oracle_actions(domain_data("retail").tasks[task_id]))[1]
+
+    task_ids = ["16", "21", "43", "5", "0", "28", "89", "24"]  # writes, calculate (forked), communicate, none
+    with ThreadPoolExecutor(4) as pool:
+        assert list(pool.map(play, task_ids)) == [1.0] * len(task_ids)
+
+
 def test_wrong_write_scores_zero(env):
     task = domain_data("retail").tasks["5"]  # gold: return water bottle 8538875209 to paypal_7644869
     actions = _oracle_actions(task)
