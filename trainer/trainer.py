@@ -74,6 +74,8 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
         _check_dataset("train_dataset", train_dataset)
         _check_dataset("eval_dataset", eval_dataset)
         self.env_factory = env_factory or functools.partial(gymnasium.make, args.env_id, **args.env_kwargs)
+        if not isinstance(model, str):
+            adapter.patch_config_for_reference_model(model)
         first_env = self.env_factory()  # fail fast on a broken factory; seeds the pool
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*'rollout_func'.*experimental", category=UserWarning)

@@ -1,0 +1,116 @@
+"""The trainer's loss on a fixed multi-turn buffer equals a hand computation of the paper's objective, and the
+sequences it scores are the episodes' token sequences, token for token.
+
+Buffer: 2 tasks x G=3 episodes of 1 or 3 turns (unequal lengths), `num_iterations=2` (the second step reuses the
+buffer with updated weights, so ratios move off 1 and get clipped), beta > 0 with a reference model. The hand
+computation runs each sequence alone (no padding) through plain `forward` + `log_softmax` with the weights the
+trainer had at each step; it shares no code with TRL or trainer/.
+Tolerance: float32 with left padding in the trainer vs unpadded sequences here (about 1e-4 relative); the KL term
+alone is larger than the loss, and 40+ tokens are clipped, so a missing term or a wrong normalizer shows.
+"""
+
+import copy
+
+import gymnasium as gym
+import pytest
+import torch
+from datasets import Dataset
+from transformers import AutoModelForCausalLM, AutoTokenizer
+
+from trainer import MultiTurnGRPOConfig, MultiTurnGRPOTrainer
+from trainer.adapter import scored_sequences
+
+G, BETA, EPS, LR = 3, 0.2, 0.2, 0.05
+
+
+class TurnsEnv(gym.Env):
+    """Task `n-<k>` needs k text replies; reward: share of vowels in the agent's text (varies within a group)."""
+
+    def reset(self, *, seed=None, options=None):
+        self.left, self.text = int(options["task_id"].split("-")[1]), ""
+        return [{"role": "user", "content": "Talk to me."}], {"tools": None}
+
+    def step(self, action):
+        self.text += action["content"] if isinstance(action, dict) else action
+        self.left -= 1
+        if self.left == 0:
+            reward = sum(c in "aeiou" for c in self.text) / max(len(self.text), 1)
+            return [{"role": "user", "content": "###STOP###"}], reward, True, False, {"reward_info": {"r": reward}}
+        return [{"role": "user", "content": "More."}], 0.0, False, False, {}
+
+
+def sequence_logps(model, ids, start):
+    """Log-probabilities of ids[start:] given their prefix."""
+    with torch.no_grad():
+        logits = model(torch.tensor([ids])).logits[0].float()
+    logp = torch.log_softmax(logits[:-1], dim=-1).gather(-1, torch.tensor(ids[1:])[:, None])[:, 0]
+    return logp[start - 1:]
+
+
+@pytest.fixture(scope="module")
+def run(tiny_checkpoint, tmp_path_factory):
+    path = tiny_checkpoint()
+    model = AutoModelForCausalLM.from_pretrained(path, attn_implementation="eager")
+    tokenizer = AutoTokenizer.from_pretrained(path)
+    args = MultiTurnGRPOConfig(
+        output_dir=str(tmp_path_factory.mktemp("loss")), per_device_train_batch_size=2 * G, num_generations=G,
+        num_iterations=2, beta=BETA, epsilon=EPS, learning_rate=LR, max_steps=2, max_new_tokens_per_turn=5,
+        max_episode_tokens=256, turn_truncation="continue", report_to=[], use_cpu=True, logging_steps=1,
+        save_strategy="no", gradient_checkpointing=False, seed=3, lr_scheduler_type="constant", disable_tqdm=True,
+    )
+    data = Dataset.from_dict({"task_id": ["n-1", "n-3"]})
+    trainer = MultiTurnGRPOTrainer(model, args, env_factory=TurnsEnv, train_dataset=data, processing_class=tokenizer)
+    calls = []
+    original = trainer.compute_loss
+
+    def recording(model, inputs, *a, **kw):
+        weights = copy.deepcopy(trainer.accelerator.unwrap_model(model).state_dict())
+        loss = original(model, inputs, *a, **kw)
+        calls.append({"inputs": inputs, "weights": weights, "loss": loss.item()})
+        return loss
+
+    trainer.compute_loss = recording
+    trainer.train()
+    return trainer, calls, path
+
+
+def test_scored_sequences_are_the_episodes(run):
+    trainer, calls, _ = run
+    episodes = trainer.last_episodes
+    expected = sorted((e.token_ids, [0] * len(e.prompt_ids) + e.env_mask) for e in episodes)
+    for call in calls:
+        assert sorted(scored_sequences(call["inputs"])) == expected
+    assert len({len(e) for e in episodes}) > 1 and {e.turns for e in episodes} == {1, 3}
+
+
+def test_loss_matches_hand_computation(run):
+    trainer, calls, path = run
+    episodes = trainer.last_episodes
+    assert len(calls) == 2 and len(episodes) == 2 * G
+
+    def policy(weights):
+        m = AutoModelForCausalLM.from_pretrained(path, attn_implementation="eager")
+        m.load_state_dict(weights)
+        return m.eval()
+
+    old, new = policy(calls[0]["weights"]), policy(calls[1]["weights"])
+    ref = AutoModelForCausalLM.from_pretrained(path, attn_implementation="eager").eval()
+    rewards = torch.tensor([e.reward for e in episodes]).view(-1, G)
+    advantages = ((rewards - rewards.mean(1, keepdim=True)) / (rewards.std(1, keepdim=True) + 1e-4)).flatten()
+    assert advantages.abs().sum() > 0
+
+    for model_at_step, call in ((old, calls[0]), (new, calls[1])):
+        total, tokens, clipped = 0.0, 0, 0
+        for e, a in zip(episodes, advantages, strict=True):
+            start, mask = len(e.prompt_ids), torch.tensor(e.env_mask, dtype=torch.bool)
+            logp = sequence_logps(model_at_step, e.token_ids, start)
+            logp_old = sequence_logps(old, e.token_ids, start)
+            logp_ref = sequence_logps(ref, e.token_ids, start)
+            ratio = torch.exp(logp - logp_old)
+            surrogate = torch.minimum(ratio * a, torch.clamp(ratio, 1 - EPS, 1 + EPS) * a)
+            kl = torch.exp(logp_ref - logp) - (logp_ref - logp) - 1
+            total += (-surrogate + BETA * kl)[mask].sum().item()
+            tokens += int(mask.sum())
+            clipped += int(((ratio - 1).abs() > EPS)[mask].sum())
+        assert call["loss"] == pytest.approx(total / tokens, rel=1e-3, abs=1e-6)
+    assert clipped > 0  # the second iteration exercises the clipped branch
