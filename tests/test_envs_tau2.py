@@ -135,14 +135,31 @@ def test_import_and_episode_never_touch_the_network():
 # ------------------------------------------------------------------------------------------ oracle and grading
 
 
-def test_oracle_scores_one_on_every_attainable_retail_task(env):
+# The default run grades a fixed quarter of retail plus every task with something special (communicate_info,
+# a transfer, calculate, no gold action); ``-m slow`` runs all 114 (about 10 s on a quiet machine).
+_SPECIAL_RETAIL = ("2", "16", "19", "24", "29", "43", "57", "89", "95", "10", "12", "26", "50", "21", "28", "38")
+_RETAIL_SUBSET = sorted({*[str(i) for i in range(0, 114, 4)], *_SPECIAL_RETAIL}, key=int)
+
+
+def _oracle_sweep(env, task_ids):
     failures = {}
-    for task_id in load_tasks("retail", "base")["task_id"]:
+    for task_id in task_ids:
         _, reward, terminated, _, info = _run(env, task_id, _oracle_actions(domain_data("retail").tasks[task_id]))
         assert terminated and info["termination_reason"] == "agent_stop"
         if reward != 1.0:
             failures[task_id] = info["reward_info"]
-    assert set(failures) == set(UNATTAINABLE_RETAIL), failures
+    assert set(failures) == set(UNATTAINABLE_RETAIL) & set(task_ids), failures
+    # Hundreds of episodes later the shared pristine DB is still exactly tau2's.
+    assert domain_data("retail").pristine_db.model_dump() == registry.get_env_constructor("retail")().tools.db.model_dump()
+
+
+def test_oracle_scores_one_on_retail_subset(env):
+    _oracle_sweep(env, _RETAIL_SUBSET)
+
+
+@pytest.mark.slow
+def test_oracle_scores_one_on_every_attainable_retail_task(env):
+    _oracle_sweep(env, load_tasks("retail", "base")["task_id"])
 
 
 @pytest.mark.parametrize("domain", ["mock", pytest.param("airline", marks=pytest.mark.slow)])
