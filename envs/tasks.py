@@ -17,7 +17,6 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
-from datasets import Dataset
 from tau2.agent.llm_agent import AGENT_INSTRUCTION, SYSTEM_PROMPT
 from tau2.data_model.tasks import Task
 from tau2.environment.environment import Environment
@@ -91,8 +90,13 @@ def split_ids(domain: str, split: str) -> tuple[str, ...]:
     return splits[split]
 
 
-def load_tasks(domain: str = "retail", split: str = "train") -> Dataset:
-    """The task ids of a tau2 domain split as a ``datasets.Dataset``; each row is a valid ``reset`` ``options``."""
+def load_tasks(domain: str = "retail", split: str = "train"):
+    """The task ids of a tau2 domain split as a ``datasets.Dataset``; each row is a valid ``reset`` ``options``.
+
+    Columns: ``task_id``, and ``domain`` (checked by ``reset``) and ``split`` (informational) for logging.
+    """
+    from datasets import Dataset  # imported here: a second of import time that env users may not need
+
     ids = split_ids(domain, split)
     return Dataset.from_dict({"task_id": list(ids), "domain": [domain] * len(ids), "split": [split] * len(ids)})
 

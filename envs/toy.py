@@ -11,7 +11,6 @@ import copy
 from typing import Any
 
 import gymnasium as gym
-from datasets import Dataset
 from gymnasium.error import ResetNeeded
 
 from envs.spaces import AssistantAction, ChatMessages, parse_action, tool_message
@@ -27,8 +26,10 @@ SECOND_TRY_DISCOUNT = 0.5
 NEAR_MISS_SCALE = 0.25
 
 
-def toy_tasks(n: int = 64) -> Dataset:
-    """``n`` task rows for ``ToyToolEnv`` (``task_id`` only; pass rows to ``reset`` as ``options``)."""
+def toy_tasks(n: int = 64):
+    """``n`` task rows for ``ToyToolEnv`` as a ``datasets.Dataset`` (``task_id`` only; rows are ``reset`` options)."""
+    from datasets import Dataset  # imported here: a second of import time that env users may not need
+
     return Dataset.from_dict({"task_id": [f"toy-{i}" for i in range(n)]})
 
 

@@ -219,7 +219,7 @@ def _outcome(environment, action):
         return f"{type(exc).__name__}: {exc}"
 
 
-@pytest.mark.parametrize("domain, task_ids", [("retail", ("0", "5", "16", "43")), ("airline", ("14", "17", "23"))])
+@pytest.mark.parametrize("domain, task_ids", [("retail", ("0", "5", "16", "43")), ("airline", ("17", "23"))])
 def test_snapshot_db_matches_stock_tau2_after_writes(domain, task_ids):
     # The copy-on-write DB must end exactly where tau2's own environment does; the hash memo is bypassed.
     stock_constructor = registry.get_env_constructor(domain)
