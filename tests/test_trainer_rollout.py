@@ -205,3 +205,25 @@ def test_envs_are_pooled_and_rows_reach_reset(tokenizer, tmp_path):
     worker.run([{"task_id": "c"}, {"task_id": "d"}])
     assert [o for _, o in seen] == [{"task_id": "a", "extra": 1}, {"task_id": "b"}, {"task_id": "c"}, {"task_id": "d"}]
     assert len({i for i, _ in seen}) == 2  # two envs, reset again for the second batch
+
+
+def test_tau2_retail_episode_under_a_scripted_policy(tokenizer, tmp_path):
+    """The real retail env and scripted user: tool result and user turns are context, the agent's stop ends it."""
+    import envs
+
+    row = envs.load_tasks("retail", "train")[0]
+    call = ('<tool_call>\n{"name": "find_user_id_by_email", "arguments": {"email": "nobody@example.com"}}\n'
+            '</tool_call><|im_end|>')
+    replies = [call, "Could you tell me your name and zip code?<|im_end|>", "Goodbye. ###STOP###<|im_end|>"]
+    worker, policy = make_worker(tokenizer, lambda: envs.Tau2Env(domain="retail", user="scripted", max_turns=10),
+                                 replies, tmp_path, max_episode_tokens=12000)
+    (e,) = worker.run([row])
+    assert (e.reason, e.turns) == ("complete", 3) and 0.0 <= e.reward <= 1.0
+    assert e.info["termination_reason"] and "reward" in e.info["reward_info"]
+    assert [m["role"] for m in e.messages][:5] == ["system", "user", "assistant", "tool", "assistant"]
+    assert [t for t, m in zip(e.completion_ids, e.env_mask, strict=True) if m] == sum(policy.replies, [])
+    context = tokenizer.decode([t for t, m in zip(e.completion_ids, e.env_mask, strict=True) if not m])
+    assert e.messages[3]["content"] in context and e.messages[5]["content"] in context  # tool result, user reply
+    last = max(i for i, m in enumerate(e.messages) if m["role"] == "assistant")
+    rendered = tokenizer.apply_chat_template(e.messages[: last + 1], tools=e.tools, tokenize=False)
+    assert tokenizer.decode(e.token_ids) == rendered.removesuffix("\n")
