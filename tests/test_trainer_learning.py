@@ -1,0 +1,48 @@
+"""Learning test: the tiny random-init SinkMoe, trained by MultiTurnGRPOTrainer on envs' ToyToolEnv, goes from a mean
+episode reward below 0.3 to above 0.8 on CPU with a fixed seed.
+
+The env is ToyToolEnv as shipped (keyword reward with near-miss credit, a retry turn at half reward); the wrapper
+only leaves the tool schema out of the prompt, which makes it 5x shorter (about 55 instead of 320 tokens) and the
+test 5x faster. Measured (seed 0): reward 0.07 at step 1, 0.20 at step 25, 0.55 at step 30, 0.79 at step 33, 1.00 from step 34
+on; 15 s of training on 2 shared cores.
+"""
+
+import time
+
+import gymnasium as gym
+import torch
+from transformers import AutoModelForCausalLM, AutoTokenizer
+
+import envs
+from trainer import MultiTurnGRPOConfig, MultiTurnGRPOTrainer
+
+MAX_STEPS = 45
+
+
+class NoTools(gym.Wrapper):
+    def reset(self, **kwargs):
+        observation, info = self.env.reset(**kwargs)
+        return observation, {**info, "tools": None}
+
+
+def test_toy_reward_rises_from_below_03_to_above_08(tiny_checkpoint, tmp_path):
+    torch.set_num_threads(1)  # two shared cores: one thread is faster than two fighting
+    path = tiny_checkpoint()
+    model = AutoModelForCausalLM.from_pretrained(path, attn_implementation="eager")
+    args = MultiTurnGRPOConfig(
+        output_dir=str(tmp_path), per_device_train_batch_size=16, num_generations=8, max_steps=MAX_STEPS,
+        learning_rate=1e-2, lr_scheduler_type="constant", max_new_tokens_per_turn=4, max_episode_tokens=512,
+        turn_truncation="continue", seed=0, report_to=[], use_cpu=True, logging_steps=1, save_strategy="no",
+        gradient_checkpointing=False, disable_tqdm=True, log_episodes_steps=0,
+    )
+    trainer = MultiTurnGRPOTrainer(model, args, env_factory=lambda: NoTools(envs.ToyToolEnv()),
+                                   train_dataset=envs.toy_tasks(64), processing_class=AutoTokenizer.from_pretrained(path))
+    start = time.perf_counter()
+    trainer.train()
+    seconds = time.perf_counter() - start
+    curve = [entry["episode/reward_mean"] for entry in trainer.state.log_history if "episode/reward_mean" in entry]
+    print(f"reward curve over {len(curve)} steps ({seconds:.0f} s):", " ".join(f"{r:.2f}" for r in curve))
+    assert len(curve) == MAX_STEPS
+    assert curve[0] < 0.3
+    assert sum(curve[-3:]) / 3 > 0.8, curve
+    assert seconds < 240  # generous for shared cores; about 15 s when they are free
