@@ -69,16 +69,6 @@ def task_datasets(script: RetailArguments):
     return train, (evaluation if len(evaluation) else None)
 
 
-def probe_environment(env_factory, row: dict) -> None:
-    """Reset one env on the first task: an unreachable user-simulator endpoint fails here, not mid-training."""
-    try:
-        env = env_factory()
-        env.reset(options=row)
-        env.close()
-    except Exception as e:  # any failure here is a setup problem the user must fix
-        raise ru.RecipeError(f"environment failed to start: {type(e).__name__}: {e}") from e
-
-
 def resume_point(args) -> str | None:
     """`--resume_from_checkpoint true` means the newest complete checkpoint in output_dir; a path is taken as is."""
     value = args.resume_from_checkpoint
@@ -146,7 +136,7 @@ def main(argv: list[str] | None = None) -> dict:
     resume = resume_point(args)
     train, evaluation = task_datasets(script)
     env_factory = partial(gymnasium.make, args.env_id, **args.env_kwargs)
-    probe_environment(env_factory, train[0])
+    ru.probe_environment(env_factory, train[0])
     model, tokenizer, model_path = ru.load_model(model_args.model_name_or_path, attn, model_args.dtype)
 
     callback = make_callback(args.output_dir)

@@ -55,8 +55,9 @@ class Point:
     status: str = "ok"  # ok | oom | timeout | error: <message>
     peak_gb: float | None = None  # peak RSS during the step minus RSS before it
     baseline_gb: float | None = None  # RSS before the step (model, inputs, interpreter)
-    step_s: float | None = None
+    step_s: float | None = None  # fastest of --steps steps
     tokens_per_s: float | None = None
+    load_avg: float | None = None  # 1-minute load average when the point finished: timings on a busy machine lie
 
 
 def _status_kb(field: str) -> int:
@@ -77,7 +78,7 @@ def _reset_peak_rss() -> bool:
         return False
 
 
-def run_point(preset: str, backend: str, length: int, batch: int, seed: int) -> Point:
+def run_point(preset: str, backend: str, length: int, batch: int, seed: int, steps: int = 1) -> Point:
     """One measurement, in this process (the worker side)."""
     import torch
     from transformers import AutoModelForCausalLM
@@ -91,10 +92,13 @@ def run_point(preset: str, backend: str, length: int, batch: int, seed: int) -> 
     baseline_kb = _status_kb("VmRSS")
     if not _reset_peak_rss():
         print("warning: cannot reset VmHWM; peak includes model construction", file=sys.stderr)
-    start = time.perf_counter()
-    loss = model(input_ids=ids, labels=ids).loss
-    loss.backward()
-    step_s = time.perf_counter() - start
+    times = []
+    for _ in range(steps):
+        start = time.perf_counter()
+        model(input_ids=ids, labels=ids).loss.backward()
+        times.append(time.perf_counter() - start)
+        model.zero_grad(set_to_none=False)  # keep grad buffers: later steps allocate what the first one did
+    step_s = min(times)
     peak_kb = _status_kb("VmHWM")
     return Point(
         preset,
@@ -105,12 +109,13 @@ def run_point(preset: str, backend: str, length: int, batch: int, seed: int) -> 
         baseline_gb=round(baseline_kb / 2**20, 3),
         step_s=round(step_s, 2),
         tokens_per_s=round(batch * length / step_s, 1),
+        load_avg=round(os.getloadavg()[0], 2),
     )
 
 
-def spawn_point(preset: str, backend: str, length: int, batch: int, seed: int, timeout: float) -> Point:
+def spawn_point(preset: str, backend: str, length: int, batch: int, seed: int, steps: int, timeout: float) -> Point:
     cmd = [sys.executable, __file__, "--worker", "--presets", preset, "--backends", backend]
-    cmd += ["--lengths", str(length), "--batch", str(batch), "--seed", str(seed)]
+    cmd += ["--lengths", str(length), "--batch", str(batch), "--seed", str(seed), "--steps", str(steps)]
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=os.environ.copy())
     except subprocess.TimeoutExpired:
@@ -126,11 +131,11 @@ def spawn_point(preset: str, backend: str, length: int, batch: int, seed: int, t
 
 def markdown(points: list[Point]) -> str:
     lines = [
-        "| preset | backend | tokens | peak - before (GB) | step (s) | tokens/s | status |",
-        "|---|---|---|---|---|---|---|",
+        "| preset | backend | tokens | peak - before (GB) | step (s) | tokens/s | load avg | status |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for p in points:
-        cells = [p.preset, p.backend, p.length * p.batch, p.peak_gb, p.step_s, p.tokens_per_s, p.status]
+        cells = [p.preset, p.backend, p.length * p.batch, p.peak_gb, p.step_s, p.tokens_per_s, p.load_avg, p.status]
         lines.append("| " + " | ".join("-" if c is None else str(c) for c in cells) + " |")
     return "\n".join(lines)
 
@@ -142,13 +147,14 @@ def main(argv: list[str] | None = None) -> list[Point]:
     parser.add_argument("--lengths", nargs="+", type=int, default=[1024, 2048, 4096])
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=int, default=1, help="training steps per point; the fastest is reported")
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per point")
     parser.add_argument("--out", type=Path, default=Path("outputs/memory_benchmark"))
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
 
     if args.worker:
-        point = run_point(args.presets[0], args.backends[0], args.lengths[0], args.batch, args.seed)
+        point = run_point(args.presets[0], args.backends[0], args.lengths[0], args.batch, args.seed, args.steps)
         print(json.dumps(dataclasses.asdict(point)))
         return [point]
 
@@ -156,7 +162,7 @@ def main(argv: list[str] | None = None) -> list[Point]:
     for preset in args.presets:
         for backend in args.backends:
             for length in args.lengths:
-                point = spawn_point(preset, backend, length, args.batch, args.seed, args.timeout)
+                point = spawn_point(preset, backend, length, args.batch, args.seed, args.steps, args.timeout)
                 print(json.dumps(dataclasses.asdict(point)), flush=True)
                 points.append(point)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -126,6 +126,16 @@ def _plain_types(hint) -> tuple[type, ...] | None:
     return tuple(out) or None
 
 
+def probe_environment(env_factory, row: dict) -> None:
+    """Reset one env on the first task: an unreachable user-simulator endpoint fails here, not mid-training."""
+    try:
+        env = env_factory()
+        env.reset(options=row)
+        env.close()
+    except Exception as e:  # any failure here is a setup problem the user must fix
+        raise RecipeError(f"environment failed to start: {type(e).__name__}: {e}") from e
+
+
 def write_atomic(path: Path, text: str) -> None:
     """Write to a temporary file beside `path`, then rename: readers never see half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)

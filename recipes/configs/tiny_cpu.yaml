@@ -8,7 +8,7 @@ dtype: float32
 domain: retail
 train_split: train
 eval_split: test
-num_eval_tasks: 4
+num_eval_tasks: 2
 
 env_id: SinkFlex/Tau2Retail-v0
 env_kwargs: {user: scripted, max_turns: 6}
@@ -20,19 +20,19 @@ output_dir: outputs/grpo-retail-tiny
 use_cpu: true
 bf16: false
 seed: 0
-max_steps: 6
+max_steps: 4
 learning_rate: 1.0e-4
 per_device_train_batch_size: 4
 gradient_accumulation_steps: 1
 num_generations: 4
-per_device_eval_batch_size: 4
+per_device_eval_batch_size: 2
 num_generations_eval: 1
 beta: 0.0
 temperature: 1.0
 logging_steps: 1
 eval_strategy: steps
-eval_steps: 3
+eval_steps: 2
 save_strategy: steps
-save_steps: 3
+save_steps: 2
 log_episodes_steps: 1
 report_to: none

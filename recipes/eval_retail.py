@@ -1,0 +1,142 @@
+"""Evaluate a checkpoint on tau2-bench retail the way the paper reports it: pass^1 (mean@1) and pass^k.
+
+    python recipes/eval_retail.py --model_name_or_path outputs/grpo-retail-tiny --num_tasks 4 --num_trials 2
+
+Episodes run through the trainer's own evaluation loop (`MultiTurnGRPOTrainer.evaluate`, no update), so pass^1 is
+the same number the trainer logs as `eval_traces/val_reward_mean@1`. pass^k per task is tau2's unbiased estimator
+(`tau2.metrics.agent_metrics.pass_hat_k`) over `num_trials` trials. Writes `results.json` and `tasks.csv` to
+`output_dir` and prints a per-task table.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import tempfile
+from collections import defaultdict
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+
+os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
+
+import recipe_utils as ru  # noqa: E402
+
+
+@dataclass
+class EvalArguments:
+    model_name_or_path: str | None = field(default=None, metadata={"help": "Checkpoint; default the tiny SinkMoe."})
+    attn_implementation: str = field(default="sink_flex", metadata={"help": "eager, sdpa, flex_attention, sink_flex."})
+    domain: str = field(default="retail", metadata={"help": "tau2 domain."})
+    split: str = field(default="test", metadata={"help": "Task split to evaluate on."})
+    num_tasks: int | None = field(default=None, metadata={"help": "Evaluate the first N tasks of the split."})
+    num_trials: int = field(default=1, metadata={"help": "Trials per task (k of pass^k)."})
+    env_id: str = field(default="SinkFlex/Tau2Retail-v0", metadata={"help": "Gymnasium id of the environment."})
+    env_kwargs: str = field(default='{"user": "scripted"}', metadata={"help": "JSON kwargs for gymnasium.make."})
+    max_turns: int = field(default=30, metadata={"help": "Agent turns per episode."})
+    max_new_tokens_per_turn: int = field(default=512, metadata={"help": "Tokens sampled per agent turn."})
+    max_episode_tokens: int = field(default=32768, metadata={"help": "Cap on one episode's tokens."})
+    temperature: float = field(default=1.0, metadata={"help": "Sampling temperature of the agent."})
+    tasks_per_batch: int = field(default=4, metadata={"help": "Tasks whose trials are generated together."})
+    output_dir: str = field(default="outputs/eval-retail", metadata={"help": "Where results go."})
+    seed: int = field(default=0, metadata={"help": "Sampling seed."})
+    use_cpu: bool = field(default=False, metadata={"help": "Run on CPU even if a GPU exists."})
+
+
+def trainer_config(a: EvalArguments, workdir: str):
+    from trainer import MultiTurnGRPOConfig
+
+    group = a.num_trials
+    return MultiTurnGRPOConfig(
+        output_dir=workdir, env_id=a.env_id, env_kwargs=a.env_kwargs, max_turns=a.max_turns,
+        max_new_tokens_per_turn=a.max_new_tokens_per_turn, max_episode_tokens=a.max_episode_tokens,
+        temperature=a.temperature, seed=a.seed, use_cpu=a.use_cpu, report_to="none", log_episodes_steps=1,
+        num_generations=max(2, group), num_generations_eval=group, per_device_train_batch_size=max(2, group),
+        per_device_eval_batch_size=group * a.tasks_per_batch, disable_tqdm=False, bf16=False,
+    )
+
+
+def evaluate(a: EvalArguments) -> dict:
+    import gymnasium
+
+    import envs
+    from trainer import MultiTurnGRPOTrainer
+
+    if a.num_trials < 1 or (a.num_tasks is not None and a.num_tasks < 1):
+        raise ru.RecipeError("num_trials and num_tasks must be >= 1")
+    attn = ru.check_attn_implementation(a.attn_implementation)
+    try:
+        tasks = envs.load_tasks(a.domain, a.split)
+    except (ValueError, KeyError) as e:
+        raise ru.RecipeError(f"cannot load tasks: {e}") from e
+    tasks = tasks.select(range(min(a.num_tasks or len(tasks), len(tasks))))
+    with tempfile.TemporaryDirectory() as workdir:
+        args = trainer_config(a, workdir)
+        env_factory = partial(gymnasium.make, args.env_id, **args.env_kwargs)
+        ru.probe_environment(env_factory, tasks[0])
+        model, tokenizer, path = ru.load_model(a.model_name_or_path, attn)
+        trainer = MultiTurnGRPOTrainer(model, args=args, env_factory=env_factory, train_dataset=tasks,
+                                       eval_dataset=tasks, processing_class=tokenizer)
+        logged = trainer.evaluate()
+        episodes = [json.loads(line) for line in (Path(workdir) / "episodes.jsonl").read_text().splitlines()]
+    return results(a, path, attn, episodes, logged)
+
+
+def results(a: EvalArguments, path: str, attn: str, episodes: list[dict], logged: dict) -> dict:
+    from tau2.metrics.agent_metrics import is_successful, pass_hat_k
+
+    per_task: dict[str, list[float]] = defaultdict(list)
+    for e in episodes:
+        if e["mode"] == "eval":
+            per_task[str(e["row"]["task_id"])].append(float(e["reward"]))
+    k = a.num_trials
+    rows = []
+    for task_id, rewards in per_task.items():
+        successes = sum(is_successful(r) for r in rewards)
+        rows.append({"task_id": task_id, "trials": len(rewards), "successes": successes,
+                     "reward_mean": sum(rewards) / len(rewards),
+                     **{f"pass^{j}": pass_hat_k(len(rewards), successes, j) for j in range(1, k + 1)}})
+    n = len(rows)
+    return {
+        "model": path, "attn_implementation": attn, "domain": a.domain, "split": a.split, "tasks": n, "trials": k,
+        "reward_mean@1": sum(r["reward_mean"] for r in rows) / n,
+        **{f"pass^{j}": sum(r[f"pass^{j}"] for r in rows) / n for j in range(1, k + 1)},
+        "trainer_logged_val_reward_mean@1": logged.get("eval_traces/val_reward_mean@1"),
+        "per_task": rows,
+    }
+
+
+def write_outputs(res: dict, output_dir: str) -> None:
+    out = Path(output_dir)
+    ru.write_atomic(out / "results.json", json.dumps(res, indent=2))
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(res["per_task"][0]))
+    writer.writeheader()
+    writer.writerows(res["per_task"])
+    ru.write_atomic(out / "tasks.csv", buf.getvalue())
+
+
+def print_table(res: dict) -> None:
+    k = res["trials"]
+    head = ["task_id", "trials", "successes", "reward_mean", *[f"pass^{j}" for j in range(1, k + 1)]]
+    print("\n| " + " | ".join(head) + " |\n|" + "---|" * len(head))
+    for row in res["per_task"]:
+        print("| " + " | ".join(f"{row[h]:.3f}" if isinstance(row[h], float) else str(row[h]) for h in head) + " |")
+    scores = ", ".join(f"pass^{j} = {res[f'pass^{j}']:.3f}" for j in range(1, k + 1))
+    print(f"\n{res['domain']}/{res['split']}, {res['tasks']} tasks x {k} trials: {scores}")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    from transformers import HfArgumentParser
+
+    (a,) = HfArgumentParser(EvalArguments).parse_args_into_dataclasses(argv)
+    res = evaluate(a)
+    write_outputs(res, a.output_dir)
+    print_table(res)
+    return res
+
+
+if __name__ == "__main__":
+    ru.run_main(main)
