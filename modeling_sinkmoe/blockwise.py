@@ -26,6 +26,7 @@ Q_BLOCK = 256
 KV_BLOCK = 128
 KV_CHUNK = 1024
 
+_FLOAT_MIN = torch.finfo(torch.float32).min
 Plan = list[tuple[int, int, list[tuple[int, int, bool]]]]  # (q0, q1, [(k0, k1, fully_visible), ...])
 
 
@@ -36,10 +37,12 @@ class _Tiles:
         self.mask, self.device = mask, device
         if isinstance(mask, SinkFlexMask):
             self.plan = _cached_plan(mask)
-            self.mods = {False: mask.mask_mod, True: mask.tile_mod}
-            batched = mask.padding is not None or mask.extra is not None
-            self.b = torch.arange(batch_size if batched else 1, device=device)[:, None, None]
-            self.h = torch.zeros((), dtype=torch.long, device=device)
+            if "blockwise_mods" not in mask.cache:  # built once per mask, i.e. once per layer type and forward
+                batched = mask.padding is not None or mask.extra is not None
+                b = torch.arange(batch_size if batched else 1, device=device)[:, None, None]
+                h = torch.zeros((), dtype=torch.long, device=device)
+                mask.cache["blockwise_mods"] = {False: mask.mask_mod, True: mask.tile_mod}, b, h
+            self.mods, self.b, self.h = mask.cache["blockwise_mods"]
         elif isinstance(mask, BlockMask):  # its block structure (union over batch) picks the tiles, mask_mod masks them
             blocks = mask.to_dense()
             if blocks.shape[1] != 1:
@@ -87,15 +90,44 @@ def _cached_plan(mask: SinkFlexMask) -> Plan:
 
 def make_plan(mask: SinkFlexMask, q_block: int, kv_block: int, kv_chunk: int) -> Plan:
     """Per query block, the runs of key blocks the structure allows, split where full/partial changes and at
-    ``kv_chunk`` keys. Key blocks that are padding in every sequence of the batch are dropped."""
-    any_vis, all_vis = mask.block_structure(q_block, kv_block)
+    ``kv_chunk`` keys; key blocks that are padding in every sequence are dropped.
+
+    Pure interval arithmetic per query block (same answer as :func:`~modeling_sinkmoe.masks.block_structure`, which
+    the tests check), so planning costs O(visited tiles) Python steps and a decode step plans in microseconds.
+    """
+    n_kv = -(-mask.kv_len // kv_block)
+    real = None
     if mask.padding is not None:
-        n_kv = any_vis.shape[1]
         pad = torch.nn.functional.pad(mask.padding, (0, n_kv * kv_block - mask.kv_len))
-        real = pad.view(pad.shape[0], n_kv, kv_block)
-        any_vis = any_vis & real.any(-1).any(0).cpu()[None, :]
-        all_vis = all_vis & real.all(-1).all(0).cpu()[None, :]
-    return _plan(any_vis, all_vis, q_block, kv_block, mask.q_len, mask.kv_len, kv_chunk)
+        real = pad.view(pad.shape[0], n_kv, kv_block).any(-1).any(0).tolist()
+    # few queries (decode): same tile budget, so longer key chunks and fewer online-softmax steps
+    kv_chunk = max(kv_chunk, q_block * kv_chunk // min(q_block, mask.q_len) // kv_block * kv_block)
+    max_run = max(1, kv_chunk // kv_block)
+    w, p, off = mask.window, mask.prefix if mask.window is not None else 0, mask.kv_offset
+    plan: Plan = []
+    for q0 in range(0, mask.q_len, q_block):
+        q1 = min(q0 + q_block, mask.q_len)
+        qa0, qa1 = q0 + mask.q_offset, q1 - 1 + mask.q_offset  # first / last absolute query position
+        # visible keys (absolute): [lo, qa1] and the prefix [0, p); fully visible: [full_lo, qa0] and [0, p)
+        lo = -(1 << 62) if w is None else qa0 - w + 1
+        full_lo = -(1 << 62) if w is None else qa1 - w + 1
+        chunks: list[tuple[int, int, bool]] = []
+        start = start_full = None
+        for j in range(n_kv + 1):
+            if j < n_kv:
+                ka0, ka1 = j * kv_block + off, min((j + 1) * kv_block, mask.kv_len) - 1 + off
+                causal = ka0 <= qa1
+                vis = causal and (ka1 >= lo or ka0 < p) and (real is None or real[j])
+                full = vis and ka1 <= qa0 and (ka0 >= full_lo or ka1 < p)
+            else:
+                vis = full = False
+            if start is not None and (not vis or full != start_full or j - start == max_run):
+                chunks.append((start * kv_block, min(j * kv_block, mask.kv_len), start_full))
+                start = None
+            if vis and start is None:
+                start, start_full = j, full
+        plan.append((q0, q1, chunks))
+    return plan
 
 
 def _plan(any_vis, all_vis, q_block, kv_block, q_len, kv_len, kv_chunk) -> Plan:
@@ -117,8 +149,10 @@ def _plan(any_vis, all_vis, q_block, kv_block, q_len, kv_len, kv_chunk) -> Plan:
 
 def _forward(q, k, v, tiles: _Tiles, groups: int):
     """q [B, Hkv, S*G, D] pre-scaled fp32, k/v [B, Hkv, Skv, D] fp32 -> out [B, Hkv, S*G, Dv], lse [B, Hkv, S*G]."""
-    out = q.new_zeros(*q.shape[:-1], v.shape[-1])
-    lse = q.new_full(q.shape[:-1], float("-inf"))
+    out = lse = None
+    if len(tiles.plan) != 1:
+        out = q.new_zeros(*q.shape[:-1], v.shape[-1])
+        lse = q.new_full(q.shape[:-1], float("-inf"))
     for q0, q1, chunks in tiles.plan:
         rows = slice(q0 * groups, q1 * groups)
         qb = q[:, :, rows]
@@ -129,7 +163,7 @@ def _forward(q, k, v, tiles: _Tiles, groups: int):
             m_new = s.amax(-1, keepdim=True)
             if m is not None:
                 m_new = torch.maximum(m, m_new)
-            m_safe = m_new.masked_fill(m_new == float("-inf"), 0.0)  # rows with nothing visible yet
+            m_safe = m_new.clamp_min(_FLOAT_MIN)  # finite even on rows with nothing visible yet
             p = s.sub_(m_safe).exp_()
             if m is None:
                 denom, acc = p.sum(-1, keepdim=True), torch.matmul(p, v[:, :, k0:k1])
@@ -139,9 +173,14 @@ def _forward(q, k, v, tiles: _Tiles, groups: int):
                 acc = acc.mul_(corr).add_(torch.matmul(p, v[:, :, k0:k1]))
             m = m_new
         if m is None:
+            if out is None:  # a single block with nothing visible
+                return q.new_zeros(*q.shape[:-1], v.shape[-1]), q.new_full(q.shape[:-1], float("-inf"))
             continue
-        out[:, :, rows] = acc / torch.where(denom > 0, denom, 1.0)
-        lse[:, :, rows] = (m_safe + denom.log()).squeeze(-1)
+        # denom >= 1 wherever a key is visible (the max term is exp(0)); 0 on fully masked rows, where acc = 0
+        block_out, block_lse = acc / denom.clamp_min(1.0), (m_safe + denom.log()).squeeze(-1)
+        if out is None:
+            return block_out, block_lse
+        out[:, :, rows], lse[:, :, rows] = block_out, block_lse
     return out, lse
 
 

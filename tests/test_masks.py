@@ -209,3 +209,31 @@ def test_registered_mask_function_through_transformers_builders():
 def test_registered_mask_function_refuses_bidirectional():
     with pytest.raises(ValueError, match="only causal"):
         sink_flex_mask(1, 4, 4, mask_function=masking_utils.bidirectional_mask_function, config=_cfg())
+
+
+def test_sinkmoe_prefix_overlay_is_recognized_and_means_what_we_assume():
+    from modeling_sinkmoe.modeling_sinkmoe import prefix_mask_function
+
+    overlay = prefix_mask_function(4)
+    # recognition treats it as causal AND key < p: check that on an index grid, so a change to it fails here
+    assert torch.equal(_evaluate(overlay, 30, 30), _evaluate(visible_prefix_overlay(4), 30, 30))
+    sliding = masking_utils.sliding_window_causal_mask_function(6)
+    assert recognize_mask_function(masking_utils.or_masks(sliding, overlay)) == (6, 4)
+
+
+@pytest.mark.parametrize("shape,window,prefix,blocks", PARAMS[::3])
+def test_blockwise_plan_agrees_with_block_structure(shape, window, prefix, blocks):
+    """The blockwise planner (interval arithmetic) and block_structure (tensor arithmetic) are written separately."""
+    q_len, kv_len, q_off, kv_off = shape
+    bq, bk = blocks
+    mask = SinkFlexMask(1, q_len, kv_len, q_off, kv_off, window, prefix, None, None)
+    any_vis, all_vis = mask.block_structure(bq, bk)
+    plan = blockwise.make_plan(mask, bq, bk, 10**9)
+    assert len(plan) == any_vis.shape[0]
+    for i, (_, _, chunks) in enumerate(plan):
+        visited = torch.zeros(any_vis.shape[1], dtype=torch.bool)
+        full = torch.zeros_like(visited)
+        for k0, k1, is_full in chunks:
+            visited[k0 // bk : -(-k1 // bk)] = True
+            full[k0 // bk : -(-k1 // bk)] = is_full
+        assert torch.equal(visited, any_vis[i]) and torch.equal(full, all_vis[i]), i
