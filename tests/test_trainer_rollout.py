@@ -227,3 +227,43 @@ def test_tau2_retail_episode_under_a_scripted_policy(tokenizer, tmp_path):
     last = max(i for i, m in enumerate(e.messages) if m["role"] == "assistant")
     rendered = tokenizer.apply_chat_template(e.messages[: last + 1], tools=e.tools, tokenize=False)
     assert tokenizer.decode(e.token_ids) == rendered.removesuffix("\n")
+
+
+TEMPLATES = {  # name: (TRL's template, special tokens it needs, end-of-turn tokens, tool-call reply, text reply)
+    "qwen3": ("qwen3_chat_template", [], ["<|im_end|>"], CALL, "The answer is 42.<|im_end|>"),
+    "gpt_oss": ("gptoss_chat_template",
+                ["<|start|>", "<|end|>", "<|return|>", "<|call|>", "<|message|>", "<|channel|>", "<|constrain|>"],
+                ["<|return|>", "<|call|>"],
+                ' to=functions.lookup<|channel|>commentary json<|message|>{"query": "capital"}<|call|>',
+                "<|channel|>final<|message|>The answer is 42.<|return|>"),
+    "llama3_1": ("llama3_1_chat_template",
+                 ["<|begin_of_text|>", "<|start_header_id|>", "<|end_header_id|>", "<|eot_id|>", "<|eom_id|>"],
+                 ["<|eot_id|>", "<|eom_id|>"], '{"name": "lookup", "parameters": {"query": "capital"}}<|eot_id|>',
+                 "The answer is 42.<|eot_id|>"),
+}
+
+
+@pytest.mark.parametrize("family", sorted(TEMPLATES))
+def test_other_template_families(tokenizer, tmp_path, family):
+    """Tool-call parsing and observation suffixes with TRL's Qwen3, gpt-oss and Llama 3.1 templates (gpt-oss closes
+    earlier turns with <|end|> where the policy samples <|return|>; the sampled token stays)."""
+    import copy
+
+    import trl.chat_template_utils as ctu
+
+    name, specials, ends, call, text = TEMPLATES[family]
+    tok = copy.deepcopy(tokenizer)
+    tok.add_special_tokens({"additional_special_tokens": specials})
+    tok.chat_template = getattr(ctu, name)
+    tok.response_template = None  # set for the Qwen2.5 template by earlier renderers; re-derived for this one
+    args = MultiTurnGRPOConfig(output_dir=str(tmp_path), report_to=[], use_cpu=True, per_device_train_batch_size=2,
+                               num_generations=2, max_new_tokens_per_turn=64)
+    policy = ScriptedPolicy(tok, [call, text, text])
+    worker = RolloutWorker(DualControlEnv, ChatRenderer(tok, tok.convert_tokens_to_ids(ends)), policy, args)
+    (e,) = worker.run([{"task_id": "t"}])
+    assert (e.reason, e.turns, e.error) == ("complete", 3, None)
+    assert e.messages[2]["tool_calls"][0]["function"] == {"name": "lookup", "arguments": {"query": "capital"}}
+    assert e.messages[4]["content"] == "The answer is 42."
+    assert [t for t, m in zip(e.completion_ids, e.env_mask, strict=True) if m] == sum(policy.replies, [])
+    context = tok.decode([t for t, m in zip(e.completion_ids, e.env_mask, strict=True) if not m])
+    assert "42" in context and "And then? (1)" in context

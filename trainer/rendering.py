@@ -60,8 +60,8 @@ class ChatRenderer:
     def observation_ids(self, messages: list[dict], tools: list[dict] | None) -> tuple[int, list[int]]:
         """`(end_of_turn_id, suffix_ids)` for observation `messages` following an assistant turn.
 
-        `end_of_turn_id` is the token that closes the assistant turn in this template (the caller appends it when the
-        sampled turn was cut before emitting one); `suffix_ids` follow it, generation prompt included.
+        `end_of_turn_id` is the token that closes an earlier assistant turn in this template (the caller appends it
+        when the sampled turn was cut before emitting one); `suffix_ids` follow it, generation prompt included.
         """
         names = [m.get("name") or "tool" for m in messages if m.get("role") == "tool"]
         stub = {"role": "assistant", "content": "" if names else "stub"}
@@ -72,10 +72,12 @@ class ChatRenderer:
         ends = [i for i, t in enumerate(prefix) if t in self.end_of_turn_ids]
         if not ends:
             raise RenderError("the chat template closes an assistant turn with none of the end-of-turn tokens")
-        prefix = prefix[: ends[-1] + 1]
-        if full[: len(prefix)] != prefix:
+        # Compare up to the closer, not through it: gpt-oss closes the last assistant turn with <|return|> (what
+        # the policy samples) but an earlier one with <|end|>. The sampled closer stays in the history.
+        close = ends[-1]
+        if full[:close] != prefix[:close]:
             raise RenderError("the chat template is not prefix-preserving for this observation")
-        return prefix[-1], full[len(prefix) :]
+        return full[close], full[close + 1 :]
 
     def parse(self, ids: list[int], prefix: list[int], tools: list[dict] | None) -> dict[str, Any]:
         """Sampled `ids` (after `prefix`) as an assistant message; unparsable tool calls come back as plain text."""
