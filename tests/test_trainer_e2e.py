@@ -155,11 +155,19 @@ class CountingEnv(gym.Env):
 
 def test_env_that_never_terminates_is_cut_by_the_turn_budget(tiny_checkpoint, tmp_path):
     model, tok = load(tiny_checkpoint)
-    trainer = MultiTurnGRPOTrainer(model, config(tmp_path, max_turns=3, max_steps=1), env_factory=CountingEnv,
+    args = config(tmp_path, max_turns=3, max_steps=1, mask_truncated_episodes=True)
+    trainer = MultiTurnGRPOTrainer(model, args, env_factory=CountingEnv,
                                    train_dataset=Dataset.from_dict({"task_id": ["a", "b"]}), processing_class=tok)
+    batches = []
+    original = trainer.compute_loss
+    trainer.compute_loss = lambda model, inputs, *a, **kw: batches.append(inputs) or original(model, inputs, *a, **kw)
     trainer.train()
     assert {(e.reason, e.turns, e.reward) for e in trainer.last_episodes} == {("max_turns", 3, 0.0)}
     assert trainer.state.log_history[0]["episode/termination/max_turns"] == 1.0
+    assert trainer.state.log_history[0]["episode/truncated_ratio"] == 1.0
+    # mask_truncated_episodes: budget-cut episodes carry no loss tokens.
+    assert all(e.agent_tokens > 0 for e in trainer.last_episodes)
+    assert batches and all(int((b["completion_mask"] * b["tool_mask"]).sum()) == 0 for b in batches)
 
 
 @pytest.mark.slow

@@ -20,7 +20,7 @@ from typing import Any
 import torch
 
 from trainer.episode import COMPLETE, Episode
-from trainer.rendering import ChatRenderer, RenderError
+from trainer.rendering import ChatRenderer
 
 logger = logging.getLogger(__name__)
 
@@ -112,7 +112,12 @@ class RolloutWorker:
                 e.finish("malformed_observation", error=f"reset: {problem}")
                 continue
             e.messages = list(observation)
-            e.prompt_ids = self.renderer.prompt_ids(e.messages, e.tools)
+            try:
+                e.prompt_ids = self.renderer.prompt_ids(e.messages, e.tools)
+            except Exception as exc:  # noqa: BLE001 - e.g. tool schemas the template cannot render
+                e.prompt_ids = self.renderer.end_of_turn_ids[:1]
+                e.finish("render_error", error=f"reset: {exc!r}")
+                continue
             if len(e) >= self.args.max_episode_tokens:
                 e.finish("max_episode_tokens", error="the reset observation alone fills the token budget")
 
@@ -171,7 +176,7 @@ class RolloutWorker:
             return
         try:
             end_of_turn, suffix = self.renderer.observation_ids(observation, e.tools)
-        except (RenderError, Exception) as exc:  # noqa: BLE001 - a template failure ends only this episode
+        except Exception as exc:  # noqa: BLE001 - RenderError or a template exception ends only this episode
             e.finish("render_error", error=repr(exc))
             return
         closer = [] if e.closed else [end_of_turn]
