@@ -87,7 +87,9 @@ def tiny_config(arch: str, tokenizer: PreTrainedTokenizerFast, **overrides):
     if arch == "sinkmoe":
         return SinkMoeConfig(**{**ids, **shape, **moe, "intermediate_size": 64, **overrides})
     if arch == "gpt_oss":
-        return GptOssConfig(**{**ids, **shape, **moe, "intermediate_size": 64, "rope_parameters": None, **overrides})
+        # YaRN x32 over 4096 positions, as gpt-oss ships it.
+        return GptOssConfig(**{**ids, **shape, **moe, "intermediate_size": 64, "max_position_embeddings": 131072,
+                               **overrides})
     if arch == "qwen3":
         return Qwen3Config(**{**ids, **shape, "tie_word_embeddings": False, **overrides})
     if arch == "llama":

@@ -110,7 +110,7 @@ def make_callback(output_dir: str):
     return RecipeCallback()
 
 
-def handle_ctrl_c(callback) -> None:
+def handle_ctrl_c(callback):
     """First Ctrl-C: finish the step, save a complete checkpoint, stop. Second: stop now (the partial save, if any,
     has no completion marker and is removed on resume)."""
 
@@ -120,10 +120,10 @@ def handle_ctrl_c(callback) -> None:
         callback.interrupted = True
         print("\ninterrupted: finishing this step and saving a checkpoint (Ctrl-C again to stop now)", file=sys.stderr)
 
-    signal.signal(signal.SIGINT, on_sigint)
+    return signal.signal(signal.SIGINT, on_sigint)
 
 
-def main(argv: list[str] | None = None) -> dict:
+def main(argv: list[str] | None = None, callbacks: tuple = ()) -> dict:
     import gymnasium
     from trl import get_peft_config
 
@@ -141,11 +141,14 @@ def main(argv: list[str] | None = None) -> dict:
 
     callback = make_callback(args.output_dir)
     trainer = MultiTurnGRPOTrainer(model, args=args, env_factory=env_factory, train_dataset=train,
-                                   eval_dataset=evaluation, processing_class=tokenizer, callbacks=[callback],
-                                   peft_config=get_peft_config(model_args))
-    handle_ctrl_c(callback)
+                                   eval_dataset=evaluation, processing_class=tokenizer,
+                                   callbacks=[callback, *callbacks], peft_config=get_peft_config(model_args))
+    previous = handle_ctrl_c(callback)
     start = time.perf_counter()
-    trainer.train(resume_from_checkpoint=resume)
+    try:
+        trainer.train(resume_from_checkpoint=resume)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     seconds = time.perf_counter() - start
     if not callback.interrupted:
         trainer.save_model(args.output_dir)

@@ -9,6 +9,7 @@ dtype: bfloat16
 use_peft: true
 lora_r: 16
 lora_alpha: 32
+lora_dropout: 0.0                   # PEFT cannot apply dropout to LoRA on expert parameters
 lora_target_modules: [q_proj, k_proj, v_proj, o_proj]
 lora_target_parameters: [mlp.experts.gate_up_proj, mlp.experts.down_proj]
 
@@ -24,7 +25,7 @@ max_episode_tokens: 32768
 
 output_dir: outputs/grpo-retail-gpt-oss-20b
 bf16: true
-gradient_checkpointing: true
+activation_checkpointing: true
 max_steps: 200
 learning_rate: 1.0e-5
 per_device_train_batch_size: 4

@@ -21,7 +21,7 @@ max_episode_tokens: 32768
 
 output_dir: outputs/grpo-retail-qwen3-4b
 bf16: true
-gradient_checkpointing: true
+activation_checkpointing: true
 max_steps: 200
 learning_rate: 1.0e-5
 per_device_train_batch_size: 8

@@ -1,0 +1,199 @@
+"""The recipes as a user runs them: configs that parse and fit the real architectures, fail-fast errors, a tiny
+end-to-end training run (mock domain: short prompts), resume, Ctrl-C, swapped checkpoints, evaluation."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium
+import pytest
+from transformers import AutoModelForCausalLM, TrainerCallback
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+
+import eval_retail  # noqa: E402
+import grpo_retail  # noqa: E402
+import recipe_utils as ru  # noqa: E402
+
+CONFIGS = sorted((ROOT / "recipes" / "configs").glob("*.yaml"))
+ACCELERATE = sorted((ROOT / "recipes" / "accelerate").glob("*.yaml"))
+# One cheap training step on tau2's mock domain (1.3K-token prompts instead of retail's 7K).
+FAST = ["--domain", "mock", "--train_split", "base", "--eval_split", "base", "--num_eval_tasks", "1",
+        "--env_id", "SinkFlex/Tau2Mock-v0", "--num_generations", "2", "--per_device_train_batch_size", "2",
+        "--per_device_eval_batch_size", "1", "--max_new_tokens_per_turn", "8", "--max_turns", "2",
+        "--max_steps", "1", "--eval_steps", "1", "--save_steps", "1", "--disable_tqdm", "true"]
+
+
+def run(argv, callbacks=()):
+    return grpo_retail.main(argv, callbacks=callbacks)
+
+
+def fails_with(capsys, main, *args) -> str:
+    with pytest.raises(SystemExit) as exit_info:
+        ru.run_main(lambda: main(*args))
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and len(err.splitlines()) == 1, err
+    return err
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.stem)
+def test_config_parses_and_its_env_builds(path, tmp_path):
+    # --use_cpu: the GPU configs ask for bf16, which TrainingArguments refuses without a device that has it.
+    script, args, model_args = grpo_retail.parse_args(["--config", str(path), "--output_dir", str(tmp_path),
+                                                       "--use_cpu", "true"])
+    assert ru.check_attn_implementation(model_args.attn_implementation) == "sink_flex"
+    assert (args.loss_type, args.importance_sampling_level, args.use_bias_correction_kl) == ("dapo", "token", False)
+    assert args.max_completion_length == args.max_new_tokens_per_turn
+    import envs  # noqa: F401
+
+    gymnasium.make(args.env_id, **args.env_kwargs).close()  # user-simulator settings are valid (no call is made)
+
+
+@pytest.mark.parametrize("path", [p for p in CONFIGS if "tiny" not in p.stem], ids=lambda p: p.stem)
+def test_gpu_config_lora_targets_exist_in_the_architecture(path, tmp_path, tiny_checkpoint):
+    from peft import get_peft_model
+    from trl import get_peft_config
+
+    _, _, model_args = grpo_retail.parse_args(["--config", str(path), "--output_dir", str(tmp_path), "--use_cpu",
+                                               "true"])
+    arch = "gpt_oss" if "gpt_oss" in path.stem else "qwen3"
+    model = AutoModelForCausalLM.from_pretrained(tiny_checkpoint(arch))
+    peft_model = get_peft_model(model, get_peft_config(model_args))
+    names = [n for n, p in peft_model.named_parameters() if p.requires_grad]
+    for target in model_args.lora_target_modules:
+        assert sum(f".{target}.lora_A" in n for n in names) == model.config.num_hidden_layers, target
+    # PEFT names a wrapped parameter after its module: one lora_A per targeted parameter under `mlp.experts`.
+    targets = model_args.lora_target_parameters or []
+    modules = {t.rsplit(".", 1)[0] for t in targets}
+    found = sum(any(f".{m}." in n for m in modules) and "lora_A" in n for n in names)
+    assert found == len(targets) * model.config.num_hidden_layers
+
+
+@pytest.mark.parametrize("path", ACCELERATE, ids=lambda p: p.stem)
+def test_accelerate_configs_load(path):
+    from accelerate.commands.config.config_args import load_config_from_file
+
+    config = load_config_from_file(str(path))
+    assert config.num_processes >= 1 and config.distributed_type is not None
+
+
+@pytest.mark.parametrize(
+    "extra,message",
+    [
+        (["--attn_implementation", "no_such_attention"], "unknown attn_implementation 'no_such_attention'"),
+        (["--model_name_or_path", "/nonexistent/checkpoint"], "cannot load model '/nonexistent/checkpoint'"),
+        (["--model_name_or_path", "no-such-org/no-such-model"], "cannot load model 'no-such-org/no-such-model'"),
+        (["--env_kwargs", '{"user": "openai", "model": "m", "api_base": "http://127.0.0.1:9/v1"}'],
+         "environment failed to start"),
+        (["--domain", "no_such_domain"], "cannot load tasks"),
+    ],
+)
+def test_bad_input_is_one_error_line_before_training(extra, message, tmp_path, capsys):
+    out = tmp_path / "run"
+    err = fails_with(capsys, run, [*FAST, "--output_dir", str(out), *extra])
+    assert message in err
+    assert not out.exists()  # nothing half-written
+
+
+def test_wrong_type_in_yaml_names_the_field(tmp_path, capsys):
+    config = tmp_path / "bad.yaml"
+    config.write_text((ROOT / "recipes/configs/tiny_cpu.yaml").read_text() + "num_eval_tasks: [1, 2]\n")
+    err = fails_with(capsys, run, ["--config", str(config), "--output_dir", str(tmp_path / "run")])
+    assert "num_eval_tasks must be int" in err
+
+
+def test_output_dir_holding_another_run_is_refused(tmp_path, capsys):
+    (tmp_path / "metrics.jsonl").write_text("{}\n")
+    err = fails_with(capsys, run, [*FAST, "--output_dir", str(tmp_path)])
+    assert "already holds a run" in err
+
+
+def test_unknown_attention_exits_nonzero_from_the_command_line(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "recipes/grpo_retail.py"), "--attn_implementation", "nope", "--output_dir",
+         str(tmp_path / "run")], capture_output=True, text=True, timeout=300, env={**os.environ, "CI": "1"})
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1].startswith("error: unknown attn_implementation 'nope'")
+
+
+def test_train_then_resume_keeps_steps_and_history(tiny_checkpoint, tmp_path):
+    out = tmp_path / "run"
+    first = run([*FAST, "--model_name_or_path", str(tiny_checkpoint()), "--output_dir", str(out)])
+    assert first["steps"] == 1 and not first["interrupted"]
+    for name in ("metrics.jsonl", "episodes.jsonl", "learning_curve.png", "summary.json", "model.safetensors"):
+        assert (out / name).stat().st_size > 0, name
+    assert (out / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    episodes = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert {e["mode"] for e in episodes} == {"train", "eval"} and all("reward" in e for e in episodes)
+    model = AutoModelForCausalLM.from_pretrained(out, attn_implementation="sink_flex")
+    assert model.config._attn_implementation == "sink_flex"
+    assert [p.name for p in ru.complete_checkpoints(out)] == ["checkpoint-1"]
+
+    (out / "checkpoint-7").mkdir()  # a save killed halfway: no completion marker
+    second = run([*FAST, "--model_name_or_path", str(tiny_checkpoint()), "--output_dir", str(out), "--max_steps",
+                  "2", "--resume_from_checkpoint", "true"])
+    assert second["steps"] == 2 and not (out / "checkpoint-7").exists()
+    history = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in history if "episode/reward_mean" in r] == [1, 2]
+    assert [s for s, _ in second["val_reward_mean@1"]] == [1, 2]
+
+
+def test_ctrl_c_stops_after_the_step_with_a_complete_checkpoint(tiny_checkpoint, tmp_path):
+    class PressCtrlC(TrainerCallback):
+        def on_step_begin(self, args, state, control, **kwargs):
+            os.kill(os.getpid(), signal.SIGINT)
+
+    out = tmp_path / "run"
+    before = signal.getsignal(signal.SIGINT)
+    summary = run([*FAST, "--model_name_or_path", str(tiny_checkpoint()), "--output_dir", str(out), "--max_steps",
+                   "3", "--save_steps", "10", "--eval_steps", "10"], callbacks=(PressCtrlC(),))
+    assert summary["interrupted"] and summary["steps"] == 1
+    assert [p.name for p in ru.complete_checkpoints(out)] == ["checkpoint-1"]
+    assert not (out / "model.safetensors").exists()  # no final model from an interrupted run
+    assert signal.getsignal(signal.SIGINT) is before
+
+
+@pytest.mark.parametrize("arch", ["gpt_oss", "qwen3"])
+def test_swapped_checkpoint_with_lora_trains(arch, tiny_checkpoint, tmp_path):
+    out = tmp_path / "run"
+    summary = run([*FAST, "--model_name_or_path", str(tiny_checkpoint(arch)), "--output_dir", str(out),
+                   "--use_peft", "true", "--lora_r", "4", "--lora_target_modules", "q_proj", "v_proj"])
+    assert summary["steps"] == 1
+    assert (out / "adapter_config.json").exists()
+
+
+@pytest.mark.slow
+def test_default_retail_recipe_runs(tmp_path):
+    summary = run(["--output_dir", str(tmp_path / "run")])
+    assert summary["steps"] == 4 and len(summary["val_reward_mean@1"]) == 2
+
+
+def test_pass_hat_k_matches_a_hand_computation():
+    def episode(task, reward):
+        return {"mode": "eval", "row": {"task_id": task}, "reward": reward}
+
+    episodes = [episode("a", 1.0), episode("a", 1.0), episode("a", 0.0), episode("b", 0.0), episode("b", 0.0),
+                episode("b", 1.0), {"mode": "train", "row": {"task_id": "a"}, "reward": 0.0}]
+    args = eval_retail.EvalArguments(num_trials=3)
+    res = eval_retail.results(args, "m", "sink_flex", episodes, {})
+    # a: 2 of 3 succeed -> pass^1 2/3, pass^2 C(2,2)/C(3,2) = 1/3, pass^3 0; b: 1 of 3 -> 1/3, 0, 0.
+    assert res["pass^1"] == pytest.approx((2 / 3 + 1 / 3) / 2)
+    assert res["pass^2"] == pytest.approx((1 / 3 + 0) / 2)
+    assert res["pass^3"] == 0.0 and res["tasks"] == 2
+
+
+def test_eval_recipe_end_to_end(tiny_checkpoint, tmp_path):
+    out = tmp_path / "eval"
+    res = eval_retail.main(["--model_name_or_path", str(tiny_checkpoint()), "--domain", "mock", "--split", "base",
+                            "--env_id", "SinkFlex/Tau2Mock-v0", "--num_tasks", "2", "--num_trials", "2",
+                            "--max_turns", "2", "--max_new_tokens_per_turn", "8", "--use_cpu", "true",
+                            "--output_dir", str(out)])
+    assert res["tasks"] == 2 and all(row["trials"] == 2 for row in res["per_task"])
+    assert res["reward_mean@1"] == pytest.approx(res["trainer_logged_val_reward_mean@1"])
+    assert json.loads((out / "results.json").read_text())["pass^2"] == res["pass^2"]
+    assert (out / "tasks.csv").read_text().splitlines()[0].startswith("task_id,trials,successes")
