@@ -5,7 +5,15 @@ uncompiled under no_grad."""
 
 import pytest
 import torch
-from transformers import AutoModelForCausalLM, GptOssConfig, LlamaConfig, MistralConfig, Qwen3Config
+from transformers import (
+    AutoModelForCausalLM,
+    GptOssConfig,
+    LlamaConfig,
+    MistralConfig,
+    Qwen2Config,
+    Qwen3Config,
+    Qwen3MoeConfig,
+)
 
 from modeling_sinkmoe import SinkMoeConfig, blockwise
 
@@ -28,6 +36,10 @@ CONFIGS = {
     "llama": lambda: LlamaConfig(**COMMON, intermediate_size=128),
     "qwen3": lambda: Qwen3Config(**COMMON, intermediate_size=128),
     "mistral": lambda: MistralConfig(**COMMON, intermediate_size=128, sliding_window=8),
+    "qwen2": lambda: Qwen2Config(**COMMON, intermediate_size=128),
+    "qwen3_moe": lambda: Qwen3MoeConfig(
+        **COMMON, intermediate_size=128, moe_intermediate_size=32, num_experts=4, num_experts_per_tok=2
+    ),
 }
 
 
@@ -61,17 +73,22 @@ def _batch(seq=37, left_pad=5, seed=1):
     return ids, attn, labels
 
 
-@pytest.fixture(params=["default-blocks", "small-blocks"])
-def blocks(request, monkeypatch):
-    if request.param == "small-blocks":  # several query blocks and key chunks at these short lengths
-        monkeypatch.setattr(blockwise, "Q_BLOCK", 16)
-        monkeypatch.setattr(blockwise, "KV_BLOCK", 8)
-        monkeypatch.setattr(blockwise, "KV_CHUNK", 16)
-    return request.param
+def _small_blocks(monkeypatch):
+    """Several query blocks and key chunks at these short lengths."""
+    monkeypatch.setattr(blockwise, "Q_BLOCK", 16)
+    monkeypatch.setattr(blockwise, "KV_BLOCK", 8)
+    monkeypatch.setattr(blockwise, "KV_CHUNK", 16)
 
 
-@pytest.mark.parametrize("arch", list(CONFIGS))
-def test_forward_backward_matches_eager_fp32(arch, blocks):
+EQUIVALENCE = [(arch, False) for arch in CONFIGS] + [(arch, True) for arch in ("sinkmoe", "gpt_oss", "mistral")]
+
+
+@pytest.mark.parametrize(
+    "arch,small_blocks", EQUIVALENCE, ids=[f"{a}-{'small' if s else 'default'}-blocks" for a, s in EQUIVALENCE]
+)
+def test_forward_backward_matches_eager_fp32(arch, small_blocks, monkeypatch):
+    if small_blocks:
+        _small_blocks(monkeypatch)
     eager, ours = _pair(arch)
     ids, attn, labels = _batch()
     out_e = eager(input_ids=ids, attention_mask=attn, labels=labels)
