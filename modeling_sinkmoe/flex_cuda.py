@@ -30,7 +30,7 @@ _CACHE_SIZE = 32
 def _ordered(dense: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Block-level dense [B, H, nq, nk] bool -> (num_blocks [B, H, nq], indices [B, H, nq, nk]), visible first."""
     num = dense.sum(-1, dtype=torch.int32)
-    idx = torch.argsort((~dense).to(torch.int8), dim=-1, stable=True).to(torch.int32)
+    idx = torch.argsort((~dense).to(torch.int32), dim=-1, stable=True).to(torch.int32)
     return num, idx
 
 

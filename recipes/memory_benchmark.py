@@ -52,6 +52,7 @@ class Point:
     backend: str
     length: int
     batch: int
+    checkpointing: bool = False  # gradient checkpointing of the decoder layers
     status: str = "ok"  # ok | oom | timeout | error: <message>
     peak_gb: float | None = None  # peak RSS during the step minus RSS before it
     baseline_gb: float | None = None  # RSS before the step (model, inputs, interpreter)
@@ -78,7 +79,9 @@ def _reset_peak_rss() -> bool:
         return False
 
 
-def run_point(preset: str, backend: str, length: int, batch: int, seed: int, steps: int = 1) -> Point:
+def run_point(
+    preset: str, backend: str, length: int, batch: int, seed: int, steps: int = 1, checkpointing: bool = False
+) -> Point:
     """One measurement, in this process (the worker side)."""
     import torch
     from transformers import AutoModelForCausalLM
@@ -88,6 +91,8 @@ def run_point(preset: str, backend: str, length: int, batch: int, seed: int, ste
     torch.manual_seed(seed)
     model = AutoModelForCausalLM.from_config(PRESETS[preset](), attn_implementation=backend, dtype=torch.float32)
     model.train()
+    if checkpointing:
+        model.gradient_checkpointing_enable()
     ids = torch.randint(0, model.config.vocab_size, (batch, length))
     baseline_kb = _status_kb("VmRSS")
     if not _reset_peak_rss():
@@ -105,6 +110,7 @@ def run_point(preset: str, backend: str, length: int, batch: int, seed: int, ste
         backend,
         length,
         batch,
+        checkpointing,
         peak_gb=round((peak_kb - baseline_kb) / 2**20, 3),
         baseline_gb=round(baseline_kb / 2**20, 3),
         step_s=round(step_s, 2),
@@ -113,29 +119,43 @@ def run_point(preset: str, backend: str, length: int, batch: int, seed: int, ste
     )
 
 
-def spawn_point(preset: str, backend: str, length: int, batch: int, seed: int, steps: int, timeout: float) -> Point:
+def spawn_point(
+    preset: str, backend: str, length: int, batch: int, seed: int, steps: int, checkpointing: bool, timeout: float
+) -> Point:
     cmd = [sys.executable, __file__, "--worker", "--presets", preset, "--backends", backend]
     cmd += ["--lengths", str(length), "--batch", str(batch), "--seed", str(seed), "--steps", str(steps)]
+    cmd += ["--gradient-checkpointing"] if checkpointing else []
+    failed = dict(preset=preset, backend=backend, length=length, batch=batch, checkpointing=checkpointing)
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=os.environ.copy())
     except subprocess.TimeoutExpired:
-        return Point(preset, backend, length, batch, status="timeout")
+        return Point(**failed, status="timeout")
     if proc.returncode in (-9, 137):  # SIGKILL, almost always the OOM killer
-        return Point(preset, backend, length, batch, status="oom")
+        return Point(**failed, status="oom")
     if proc.returncode != 0:
         tail = (proc.stderr.strip().splitlines() or ["?"])[-1]
         status = "oom" if "memory" in tail.lower() else f"error: {tail[:200]}"
-        return Point(preset, backend, length, batch, status=status)
+        return Point(**failed, status=status)
     return Point(**json.loads(proc.stdout.strip().splitlines()[-1]))
 
 
 def markdown(points: list[Point]) -> str:
     lines = [
-        "| preset | backend | tokens | peak - before (GB) | step (s) | tokens/s | load avg | status |",
-        "|---|---|---|---|---|---|---|---|",
+        "| preset | backend | checkpointing | tokens | peak - before (GB) | step (s) | tokens/s | load avg | status |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for p in points:
-        cells = [p.preset, p.backend, p.length * p.batch, p.peak_gb, p.step_s, p.tokens_per_s, p.load_avg, p.status]
+        cells = [
+            p.preset,
+            p.backend,
+            p.checkpointing,
+            p.length * p.batch,
+            p.peak_gb,
+            p.step_s,
+            p.tokens_per_s,
+            p.load_avg,
+            p.status,
+        ]
         lines.append("| " + " | ".join("-" if c is None else str(c) for c in cells) + " |")
     return "\n".join(lines)
 
@@ -148,13 +168,22 @@ def main(argv: list[str] | None = None) -> list[Point]:
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--steps", type=int, default=1, help="training steps per point; the fastest is reported")
+    parser.add_argument("--gradient-checkpointing", action="store_true", help="checkpoint the decoder layers")
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per point")
     parser.add_argument("--out", type=Path, default=Path("outputs/memory_benchmark"))
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
 
     if args.worker:
-        point = run_point(args.presets[0], args.backends[0], args.lengths[0], args.batch, args.seed, args.steps)
+        point = run_point(
+            args.presets[0],
+            args.backends[0],
+            args.lengths[0],
+            args.batch,
+            args.seed,
+            args.steps,
+            args.gradient_checkpointing,
+        )
         print(json.dumps(dataclasses.asdict(point)))
         return [point]
 
@@ -162,7 +191,16 @@ def main(argv: list[str] | None = None) -> list[Point]:
     for preset in args.presets:
         for backend in args.backends:
             for length in args.lengths:
-                point = spawn_point(preset, backend, length, args.batch, args.seed, args.steps, args.timeout)
+                point = spawn_point(
+                    preset,
+                    backend,
+                    length,
+                    args.batch,
+                    args.seed,
+                    args.steps,
+                    args.gradient_checkpointing,
+                    args.timeout,
+                )
                 print(json.dumps(dataclasses.asdict(point)), flush=True)
                 points.append(point)
     args.out.mkdir(parents=True, exist_ok=True)

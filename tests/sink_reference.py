@@ -27,7 +27,7 @@ def reference_attention(q, k, v, visible, sinks=None, scale=None):
     scale = q.shape[-1] ** -0.5 if scale is None else scale
     scores = (q @ k.transpose(-1, -2) * scale).masked_fill(~visible, float("-inf"))
     if sinks is None:
-        sink = torch.full((q.shape[1],), float("-inf"), dtype=torch.float64)
+        sink = torch.full((q.shape[1],), float("-inf"), dtype=torch.float64, device=q.device)
     else:
         sink = sinks.double()
     scores = torch.cat([scores, sink[None, :, None, None].expand(*scores.shape[:-1], 1)], dim=-1)
