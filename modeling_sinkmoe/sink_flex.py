@@ -10,7 +10,10 @@ Kernels (see :func:`_select_kernel`): ``flex`` = compiled FlexAttention with an 
 recomputing backward (:mod:`.blockwise`), the default on CPU and the decode path (few queries, no grad) everywhere.
 Override with the env var ``SINK_FLEX_KERNEL=flex|blockwise|auto`` (wins) or a config attribute ``sink_flex_kernel``.
 A dense 4D tensor mask is accepted and runs on the blockwise kernel without block skipping; a BlockMask is passed
-through to flex (or its block structure drives the blockwise kernel). Dropout is not supported.
+through to flex (or its block structure drives the blockwise kernel).
+
+Left out (each raises): attention dropout, bidirectional attention, logit softcapping and position biases; mask
+overlays that unmask keys outside causal AND (window OR prefix) are not supported (see :mod:`.masks`).
 """
 
 from __future__ import annotations
@@ -105,6 +108,9 @@ def sink_flex_attention_forward(
     """transformers attention function. query [B, H, Sq, D], key/value [B, Hkv, Skv, D] -> ([B, Sq, H, Dv], None)."""
     if dropout > 0:
         raise ValueError(f"sink_flex: attention dropout is not supported (got dropout={dropout}); set it to 0")
+    for unsupported in ("softcap", "position_bias"):
+        if kwargs.get(unsupported) is not None:
+            raise ValueError(f"sink_flex: {unsupported} is not supported")
     if query.shape[-1] != key.shape[-1]:
         raise ValueError(f"sink_flex: head_dim mismatch, query has {query.shape[-1]} and key has {key.shape[-1]}")
     if query.shape[1] % key.shape[1] or key.shape[1] != value.shape[1] or key.shape[2] != value.shape[2]:

@@ -231,6 +231,8 @@ def test_bad_input_errors():
     module = _Module(4, 2)
     with pytest.raises(ValueError, match="dropout"):
         sink_flex_attention_forward(module, q, k, v, None, dropout=0.1)
+    with pytest.raises(ValueError, match="softcap is not supported"):
+        sink_flex_attention_forward(module, q, k, v, None, softcap=30.0)
     with pytest.raises(ValueError, match="head_dim mismatch"):
         sink_flex_attention_forward(module, q, k[..., :8], v, None)
     with pytest.raises(TypeError, match="attention_mask must be"):
