@@ -3,8 +3,8 @@ episode reward below 0.3 to above 0.8 on CPU with a fixed seed.
 
 The env is ToyToolEnv as shipped (keyword reward with near-miss credit, a retry turn at half reward); the wrapper
 only leaves the tool schema out of the prompt, which makes it 5x shorter (about 55 instead of 320 tokens) and the
-test 5x faster. Measured (seed 0): reward 0.07 at step 1, 0.20 at step 25, 0.55 at step 30, 0.79 at step 33, 1.00 from step 34
-on; 15 s of training on 2 shared cores.
+test 5x faster. Measured (seed 0, fp32, one thread): reward 0.07 at step 1, 0.26 at step 20, 0.57 at step 24, 0.81 at
+step 34 (with dips), 1.00 at step 45, 0.90-1.00 over the last 15 steps; 16 s of training on 2 shared cores.
 """
 
 import time
@@ -16,7 +16,7 @@ from transformers import AutoModelForCausalLM, AutoTokenizer
 import envs
 from trainer import MultiTurnGRPOConfig, MultiTurnGRPOTrainer
 
-MAX_STEPS = 45
+MAX_STEPS = 60
 
 
 class NoTools(gym.Wrapper):
@@ -26,23 +26,27 @@ class NoTools(gym.Wrapper):
 
 
 def test_toy_reward_rises_from_below_03_to_above_08(tiny_checkpoint, tmp_path):
-    torch.set_num_threads(1)  # two shared cores: one thread is faster than two fighting
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # two shared cores: one thread is faster than two fighting, and deterministic
     path = tiny_checkpoint()
     model = AutoModelForCausalLM.from_pretrained(path, attn_implementation="eager")
     args = MultiTurnGRPOConfig(
         output_dir=str(tmp_path), per_device_train_batch_size=16, num_generations=8, max_steps=MAX_STEPS,
-        learning_rate=1e-2, lr_scheduler_type="constant", max_new_tokens_per_turn=4, max_episode_tokens=512,
+        learning_rate=2e-2, lr_scheduler_type="constant", max_new_tokens_per_turn=4, max_episode_tokens=512,
         turn_truncation="continue", seed=0, report_to=[], use_cpu=True, logging_steps=1, save_strategy="no",
         gradient_checkpointing=False, disable_tqdm=True, log_episodes_steps=0,
     )
     trainer = MultiTurnGRPOTrainer(model, args, env_factory=lambda: NoTools(envs.ToyToolEnv()),
                                    train_dataset=envs.toy_tasks(64), processing_class=AutoTokenizer.from_pretrained(path))
     start = time.perf_counter()
-    trainer.train()
+    try:
+        trainer.train()
+    finally:
+        torch.set_num_threads(threads)
     seconds = time.perf_counter() - start
     curve = [entry["episode/reward_mean"] for entry in trainer.state.log_history if "episode/reward_mean" in entry]
     print(f"reward curve over {len(curve)} steps ({seconds:.0f} s):", " ".join(f"{r:.2f}" for r in curve))
     assert len(curve) == MAX_STEPS
     assert curve[0] < 0.3
-    assert sum(curve[-3:]) / 3 > 0.8, curve
-    assert seconds < 240  # generous for shared cores; about 15 s when they are free
+    assert sum(curve[-5:]) / 5 > 0.8, curve
+    assert seconds < 240  # generous for shared cores; about 16 s measured

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 
+import torch
 from trl import GRPOConfig
 
 TURN_TRUNCATION_MODES = ("end", "continue")
@@ -90,6 +91,13 @@ class MultiTurnGRPOConfig(GRPOConfig):
     router_aux_loss_coef: float | None = field(
         default=0.0, metadata={"help": "GRPOConfig field; 0.0 keeps the MoE load-balancing term out (paper)."}
     )
+    bf16: bool | None = field(
+        default=None,
+        metadata={
+            "help": "bf16 mixed precision. None: on when a CUDA device is used, off on CPU (TRL's default, on, "
+            "makes CPU autocast bf16: slower on most CPUs and too coarse for the loss and KL)."
+        },
+    )
     num_generations_eval: int | None = field(
         default=1, metadata={"help": "GRPOConfig field; 1 makes evaluation the validation reward mean@1."}
     )
@@ -113,5 +121,7 @@ class MultiTurnGRPOConfig(GRPOConfig):
                 f"({self.max_episode_tokens})"
             )
         self.max_completion_length = self.max_new_tokens_per_turn
+        if self.bf16 is None:
+            self.bf16 = not self.fp16 and not self.use_cpu and torch.cuda.is_available()
         super().__post_init__()
 
