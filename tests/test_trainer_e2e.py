@@ -107,6 +107,9 @@ def test_toy_run_logs_metrics_eval_and_episodes(tiny_checkpoint, tmp_path):
     records = [json.loads(line) for line in (tmp_path / EPISODES_FILE).read_text().splitlines()]
     assert {r["mode"] for r in records} == {"train", "eval"}
     assert sum(r["mode"] == "train" for r in records) == 2 * 4  # both steps, all episodes
+    # Each group of G=2 consecutive rollouts shares one task (the row passed to reset).
+    tasks = [r["row"]["task_id"] for r in records if r["mode"] == "train" and r["step"] == 0]
+    assert tasks[0::2] == tasks[1::2] and len(set(tasks)) == 2
     for r in records:
         assert r["messages"][0]["role"] == "system" and r["termination_reason"] == "complete"
         assert r["reward"] == pytest.approx(r["reward_info"]["reward"]) and r["row"]["task_id"].startswith("toy-")

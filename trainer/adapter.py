@@ -18,12 +18,16 @@ The trainer plugs into GRPOTrainer through its public (experimental) `rollout_fu
 
 from __future__ import annotations
 
+import warnings
 from types import MappingProxyType
 from typing import Any
 
 import torch
+import trl
 
 TRL_VERSION = "1.16"
+if not trl.__version__.startswith(TRL_VERSION + "."):
+    warnings.warn(f"trainer/adapter.py was written for TRL {TRL_VERSION}.x; found {trl.__version__}", stacklevel=2)
 
 
 class GRPOHooks:

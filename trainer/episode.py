@@ -15,6 +15,8 @@ from typing import Any
 # truncations: a budget or the env's own limit cut it, or something failed and the episode scores 0.
 COMPLETE = "complete"
 TRUNCATIONS = ("max_turns", "max_episode_tokens", "max_new_tokens_per_turn", "env_truncated")
+FAILURES = ("env_error", "env_timeout", "malformed_observation", "render_error")
+REASONS = (COMPLETE, *TRUNCATIONS, *FAILURES)
 
 
 @dataclass

@@ -2,7 +2,7 @@
 
 Names logged per generation batch (TRL prefixes `eval_` in evaluation):
 - `episode/reward_mean`, `episode/reward_std`, `episode/success_rate`, `episode/truncated_ratio`,
-  `episode/termination/<reason>` (fraction of episodes);
+  `episode/termination/<reason>` (fraction of episodes, for every reason in `episode.REASONS`);
 - `episode/turns_mean`, `episode/tool_calls_mean`, `episode/invalid_actions_mean` (env counters when the env
   reports them, else counted from the parsed actions / 0);
 - `tokens/agent_mean` (sampled, loss-carrying), `tokens/context_mean` (prompt + observations + template);
@@ -21,7 +21,7 @@ from typing import Any
 
 import torch
 
-from trainer.episode import Episode
+from trainer.episode import REASONS, Episode
 
 
 def tool_calls(e: Episode) -> list[dict]:
@@ -70,8 +70,9 @@ class EpisodeMetrics:
             "tokens/agent_mean": col["agent"].mean().item(),
             "tokens/context_mean": col["context"].mean().item(),
         }
+        # Every reason every time (zeros included), so averages over several steps at a log stay fractions.
         reasons = Counter(self._gather_objects([e.reason for e in episodes]))
-        out.update({f"episode/termination/{r}": n / len(reward) for r, n in sorted(reasons.items())})
+        out.update({f"episode/termination/{r}": reasons.get(r, 0) / len(reward) for r in REASONS})
         if mode == "train":
             self.window.extend(reward.tolist())
             out["traces/train_score_proxy"] = out["episode/reward_mean"]

@@ -59,6 +59,16 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
             `gymnasium.make(args.env_id, **args.env_kwargs)`.
         train_dataset / eval_dataset: rows passed to `env.reset(options=row)` (e.g. a `task_id` column).
         processing_class, callbacks, optimizers, peft_config: as for `GRPOTrainer`.
+
+    Example::
+
+        import envs, modeling_sinkmoe
+        model, tokenizer = modeling_sinkmoe.loading.load_model_and_tokenizer(path, attn_implementation="sink_flex")
+        args = MultiTurnGRPOConfig(output_dir="out", env_id="SinkFlex/Tau2Retail-v0", env_kwargs={"user": "scripted"},
+                                   num_generations=8, per_device_train_batch_size=8, max_turns=30, beta=0.01)
+        trainer = MultiTurnGRPOTrainer(model, args, train_dataset=envs.load_tasks("retail", "train"),
+                                       processing_class=tokenizer)
+        trainer.train()
     """
 
     def __init__(self, model, args: MultiTurnGRPOConfig | None = None, env_factory: Callable[[], Any] | None = None,
