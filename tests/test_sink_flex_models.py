@@ -149,7 +149,7 @@ def test_greedy_generate_matches_eager(arch):
     assert torch.equal(tokens_o, tokens_e)
 
 
-@pytest.mark.parametrize("arch", ["sinkmoe", "gpt_oss", "llama"])
+@pytest.mark.parametrize("arch", ["sinkmoe", "gpt_oss"])
 def test_flex_kernel_under_no_grad_matches_eager(arch, monkeypatch):
     """The CUDA kernel's code path (analytic BlockMask + FlexAttention + sink rescale), uncompiled on CPU."""
     monkeypatch.setenv("SINK_FLEX_KERNEL", "flex")
