@@ -170,7 +170,7 @@ def test_swapped_checkpoint_with_lora_trains(arch, tiny_checkpoint, tmp_path):
 @pytest.mark.slow
 def test_default_retail_recipe_runs(tmp_path):
     summary = run(["--output_dir", str(tmp_path / "run")])
-    assert summary["steps"] == 4 and len(summary["val_reward_mean@1"]) == 2
+    assert summary["steps"] == 8 and len(summary["val_reward_mean@1"]) == 2
 
 
 def test_pass_hat_k_matches_a_hand_computation():

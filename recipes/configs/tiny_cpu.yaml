@@ -20,7 +20,7 @@ output_dir: outputs/grpo-retail-tiny
 use_cpu: true
 bf16: false
 seed: 0
-max_steps: 4
+max_steps: 8
 learning_rate: 1.0e-4
 per_device_train_batch_size: 4
 gradient_accumulation_steps: 1
@@ -31,8 +31,8 @@ beta: 0.0
 temperature: 1.0
 logging_steps: 1
 eval_strategy: steps
-eval_steps: 2
+eval_steps: 4
 save_strategy: steps
-save_steps: 2
+save_steps: 4
 log_episodes_steps: 1
 report_to: none
