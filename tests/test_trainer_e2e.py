@@ -14,7 +14,7 @@ import envs
 from trainer import MultiTurnGRPOConfig, MultiTurnGRPOTrainer
 from trainer.trainer import EPISODES_FILE
 
-FAST = {"report_to": [], "use_cpu": True, "save_strategy": "no", "gradient_checkpointing": False,
+FAST = {"report_to": [], "use_cpu": True, "save_strategy": "no", "activation_checkpointing": False,
         "disable_tqdm": True, "logging_steps": 1}
 
 

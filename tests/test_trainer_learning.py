@@ -34,7 +34,7 @@ def test_toy_reward_rises_from_below_03_to_above_08(tiny_checkpoint, tmp_path):
         output_dir=str(tmp_path), per_device_train_batch_size=16, num_generations=8, max_steps=MAX_STEPS,
         learning_rate=2e-2, lr_scheduler_type="constant", max_new_tokens_per_turn=4, max_episode_tokens=512,
         turn_truncation="continue", seed=0, report_to=[], use_cpu=True, logging_steps=1, save_strategy="no",
-        gradient_checkpointing=False, disable_tqdm=True, log_episodes_steps=0,
+        activation_checkpointing=False, disable_tqdm=True, log_episodes_steps=0,
     )
     trainer = MultiTurnGRPOTrainer(model, args, env_factory=lambda: NoTools(envs.ToyToolEnv()),
                                    train_dataset=envs.toy_tasks(64), processing_class=AutoTokenizer.from_pretrained(path))

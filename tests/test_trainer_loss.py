@@ -56,7 +56,7 @@ def run(tiny_checkpoint, tmp_path_factory):
         output_dir=str(tmp_path_factory.mktemp("loss")), per_device_train_batch_size=2 * G, num_generations=G,
         num_iterations=2, beta=BETA, epsilon=EPS, learning_rate=LR, max_steps=2, max_new_tokens_per_turn=5,
         max_episode_tokens=256, turn_truncation="continue", report_to=[], use_cpu=True, logging_steps=1,
-        save_strategy="no", gradient_checkpointing=False, seed=3, lr_scheduler_type="constant", disable_tqdm=True,
+        save_strategy="no", activation_checkpointing=False, seed=3, lr_scheduler_type="constant", disable_tqdm=True,
     )
     data = Dataset.from_dict({"task_id": ["n-1", "n-3"]})
     trainer = MultiTurnGRPOTrainer(model, args, env_factory=TurnsEnv, train_dataset=data, processing_class=tokenizer)

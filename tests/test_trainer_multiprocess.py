@@ -66,7 +66,7 @@ def main(checkpoint: str, out_dir: str) -> None:
     args = MultiTurnGRPOConfig(
         output_dir=out_dir, per_device_train_batch_size=G, num_generations=G, max_steps=STEPS, learning_rate=1e-3,
         max_new_tokens_per_turn=4, max_episode_tokens=256, turn_truncation="continue", shuffle_dataset=False,
-        report_to=[], use_cpu=True, save_strategy="no", gradient_checkpointing=False, disable_tqdm=True,
+        report_to=[], use_cpu=True, save_strategy="no", activation_checkpointing=False, disable_tqdm=True,
         logging_steps=1, log_episodes_steps=1,
     )
     model = AutoModelForCausalLM.from_pretrained(checkpoint, attn_implementation="eager")

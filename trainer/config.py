@@ -121,6 +121,10 @@ class MultiTurnGRPOConfig(GRPOConfig):
                 f"({self.max_episode_tokens})"
             )
         self.max_completion_length = self.max_new_tokens_per_turn
+        # TRL's base config still defaults the deprecated `gradient_checkpointing` (True), which makes transformers
+        # warn on every construction; resolve the alias as transformers would, without the warning.
+        if self.activation_checkpointing is None and self.gradient_checkpointing is not None:
+            self.activation_checkpointing = self.gradient_checkpointing
         if self.bf16 is None:
             self.bf16 = not self.fp16 and not self.use_cpu and torch.cuda.is_available()
         super().__post_init__()
