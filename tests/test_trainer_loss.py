@@ -5,8 +5,9 @@ Buffer: 2 tasks x G=3 episodes of 1 or 3 turns (unequal lengths), `num_iteration
 buffer with updated weights, so ratios move off 1 and get clipped), beta > 0 with a reference model. The hand
 computation runs each sequence alone (no padding) through plain `forward` + `log_softmax` with the weights the
 trainer had at each step; it shares no code with TRL or trainer/.
-Tolerance: float32 with left padding in the trainer vs unpadded sequences here (about 1e-4 relative); the KL term
-alone is larger than the loss, and 40+ tokens are clipped, so a missing term or a wrong normalizer shows.
+Tolerance: float32 with left padding and a fused LM head in the trainer vs unpadded plain forwards here (agreement
+about 1e-5 relative); the KL term alone is larger than the loss and 40+ tokens are clipped, so a missing term, a
+missing clip or a wrong normalizer shows.
 """
 
 import copy
@@ -112,5 +113,5 @@ def test_loss_matches_hand_computation(run):
             total += (-surrogate + BETA * kl)[mask].sum().item()
             tokens += int(mask.sum())
             clipped += int(((ratio - 1).abs() > EPS)[mask].sum())
-        assert call["loss"] == pytest.approx(total / tokens, rel=1e-3, abs=1e-6)
+        assert call["loss"] == pytest.approx(total / tokens, rel=5e-5, abs=1e-7)
     assert clipped > 0  # the second iteration exercises the clipped branch
