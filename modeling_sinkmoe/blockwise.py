@@ -219,7 +219,8 @@ class _BlockwiseAttention(torch.autograd.Function):
         q, k, v, out, lse = ctx.saved_tensors
         if dout is None:
             dout = torch.zeros_like(out)
-        dq, dk, dv = _backward(q, k, v, out, lse, dout.contiguous(), dlse, ctx.tiles, ctx.groups)
+        with torch.autocast(q.device.type, enabled=False):  # fp32 tiles by design, also under mixed precision
+            dq, dk, dv = _backward(q, k, v, out, lse, dout.float().contiguous(), dlse, ctx.tiles, ctx.groups)
         return dq, dk, dv, None, None
 
 
@@ -235,6 +236,11 @@ def blockwise_attention(
     Returns ``(out [B, H, Sq, Dv] fp32, lse [B, H, Sq] fp32)``, both differentiable; fully masked rows give
     out = 0 and lse = -inf.
     """
+    with torch.autocast(query.device.type, enabled=False):  # fp32 tiles by design, also under mixed precision
+        return _blockwise_attention(query, key, value, mask, scale)
+
+
+def _blockwise_attention(query, key, value, mask, scale):
     b, h, sq, _ = query.shape
     hkv, skv = key.shape[1], key.shape[2]
     groups = h // hkv

@@ -128,7 +128,8 @@ def sink_flex_attention_forward(
     if kernel == "flex" and not isinstance(mask, torch.Tensor):
         block_mask = mask if isinstance(mask, BlockMask) else flex_cuda.block_mask_for(mask, query.device)
         if query.device.type == "cuda":
-            out = _compiled_flex_sink()(query, key, value, block_mask, scale, s_aux)
+            with torch.autocast("cuda", enabled=False):  # q/k/v keep their dtype; the LSE and sink math stay fp32
+                out = _compiled_flex_sink()(query, key, value, block_mask, scale, s_aux)
         else:  # uncompiled CPU flex (a check of this path), only without grad: it refuses inputs that require grad
             out = _flex_sink(query.detach(), key.detach(), value.detach(), block_mask, scale, s_aux)
     else:

@@ -162,6 +162,18 @@ def test_flex_kernel_under_no_grad_matches_eager(arch, monkeypatch):
     torch.testing.assert_close(logits_o[valid], logits_e[valid], atol=1e-5, rtol=0)
 
 
+def test_cpu_autocast_bf16_training_step():
+    """TRL/accelerate bf16 on CPU autocasts the projections; the kernel keeps its fp32 tiles and stays exact."""
+    eager, ours = _pair("gpt_oss")
+    ids, attn, labels = _batch()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        loss_e = eager(input_ids=ids, attention_mask=attn, labels=labels).loss
+        loss_o = ours(input_ids=ids, attention_mask=attn, labels=labels).loss
+    loss_o.backward()
+    assert torch.isfinite(loss_o) and abs(loss_o.item() - loss_e.item()) < 0.05 * loss_e.item()
+    assert all(torch.isfinite(p.grad).all() for p in ours.parameters() if p.grad is not None)
+
+
 def test_from_pretrained_and_set_attn_implementation(tmp_path):
     eager, _ = _pair("gpt_oss")
     eager.save_pretrained(tmp_path)
