@@ -10,6 +10,7 @@ TRL internals are reached only through `trainer/adapter.py`. It does not impleme
 from __future__ import annotations
 
 import functools
+import importlib
 import time
 import warnings
 from collections.abc import Callable
@@ -83,6 +84,8 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
             raise ValueError("train_dataset is required: its rows are the tasks passed to env.reset(options=row)")
         _check_dataset("train_dataset", train_dataset)
         _check_dataset("eval_dataset", eval_dataset)
+        if env_factory is None and args.env_id.startswith("SinkFlex/"):
+            importlib.import_module("envs")  # registers the SinkFlex/* Gymnasium ids
         self.env_factory = env_factory or functools.partial(gymnasium.make, args.env_id, **args.env_kwargs)
         if not isinstance(model, str):
             adapter.patch_config_for_reference_model(model)
