@@ -267,3 +267,20 @@ def test_other_template_families(tokenizer, tmp_path, family):
     assert [t for t, m in zip(e.completion_ids, e.env_mask, strict=True) if m] == sum(policy.replies, [])
     context = tok.decode([t for t, m in zip(e.completion_ids, e.env_mask, strict=True) if not m])
     assert "42" in context and "And then? (1)" in context
+
+
+def test_sampling_logprobs_line_up_with_the_tokens(tokenizer, tmp_path):
+    """With vLLM the generate call returns per-token logprobs: they follow the sampled ids, 0.0 under context."""
+    worker, policy = make_worker(tokenizer, DualControlEnv, ["Hi there.<|im_end|>"], tmp_path)
+    scripted = worker.generate
+
+    def with_logprobs(prompts):
+        ids, _ = scripted(prompts)
+        return ids, [[-0.5 - i for i in range(len(x))] for x in ids]
+
+    worker.generate = with_logprobs
+    (e,) = worker.run([{"task_id": "t"}])
+    n = len(policy.replies[0])
+    sampled = [lp for lp, m in zip(e.logprobs, e.env_mask, strict=True) if m]
+    assert sampled == [-0.5 - i for i in range(n)] * 2
+    assert all(lp == 0.0 for lp, m in zip(e.logprobs, e.env_mask, strict=True) if not m)
