@@ -161,9 +161,13 @@ def sink_flex_mask(
     recognized = recognize_mask_function(mask_function)
     if recognized is not None:
         (window, prefix), extra = recognized, None
-    else:
+    else:  # the exact function goes along; window/prefix only bound which tiles are visited
         window = local_size
         prefix = int(getattr(config, "visible_prefix_length", 0) or 0)
+        if prefix and window is not None:
+            # an unrecognized overlay may place the prefix elsewhere (packed sequences restart positions per document,
+            # so each document has its own prefix): only causality still bounds the tiles
+            window, prefix = None, 0
         extra = offset_mask(mask_function, q_offset, kv_offset)
     padding = None
     if attention_mask is not None:

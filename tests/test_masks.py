@@ -202,7 +202,8 @@ def test_registered_mask_function_through_transformers_builders():
     with_prefix = create_sliding_window_causal_mask(
         config=cfg_p, inputs_embeds=embeds, attention_mask=None, cache=None, or_mask_function=overlay
     )
-    assert not with_prefix.analytic and (with_prefix.window, with_prefix.prefix) == (6, 3)
+    # unrecognized + prefix: where the prefix lies is unknown (packed documents each have one): causal bound only
+    assert not with_prefix.analytic and (with_prefix.window, with_prefix.prefix) == (None, 0)
     assert torch.equal(_evaluate(with_prefix.mask_mod, 20, 20), reference_visible(20, 20, window=6, prefix=3)[:, 0])
 
 

@@ -162,6 +162,22 @@ def test_flex_kernel_under_no_grad_matches_eager(arch, monkeypatch):
     torch.testing.assert_close(logits_o[valid], logits_e[valid], atol=1e-5, rtol=0)
 
 
+@pytest.mark.parametrize("arch", ["sinkmoe", "gpt_oss"])
+def test_packed_sequences_match_eager(arch):
+    """position_ids restarting per document (padding-free packing): masks, windows and SinkMoe's prefix per document."""
+    eager, ours = _pair(arch)
+    ids = torch.randint(0, 128, (1, 45), generator=torch.Generator().manual_seed(0))
+    position_ids = torch.cat([torch.arange(20), torch.arange(25)])[None]
+    out_e = eager(input_ids=ids, position_ids=position_ids, labels=ids)
+    out_o = ours(input_ids=ids, position_ids=position_ids, labels=ids)
+    torch.testing.assert_close(out_o.logits, out_e.logits, atol=1e-5, rtol=0)
+    out_e.loss.backward()
+    out_o.loss.backward()
+    for (name, p), q in zip(eager.named_parameters(), ours.parameters(), strict=True):
+        if p.grad is not None:
+            torch.testing.assert_close(q.grad, p.grad, atol=1e-5, rtol=0, msg=lambda m, n=name: f"{n}: {m}")
+
+
 def test_cpu_autocast_bf16_training_step():
     """TRL/accelerate bf16 on CPU autocasts the projections; the kernel keeps its fp32 tiles and stays exact."""
     eager, ours = _pair("gpt_oss")
