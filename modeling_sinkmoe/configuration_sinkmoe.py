@@ -4,6 +4,8 @@ Everything a shape depends on is validated here, so a bad field fails at constru
 surfacing as a shape error deep in a forward.
 """
 
+from types import MappingProxyType
+
 from huggingface_hub.dataclasses import strict
 from transformers import PreTrainedConfig
 
@@ -34,6 +36,10 @@ class SinkMoeConfig(PreTrainedConfig):
     """
 
     model_type = "sinkmoe"
+    # TRL's create_model_from_path reads `config.auto_map` for architectures outside the transformers namespace
+    # (as this one is); an empty map sends it to AutoModelForCausalLM, where `import modeling_sinkmoe` registered
+    # us. Read-only, since a class attribute is shared by every instance.
+    auto_map = MappingProxyType({})
     keys_to_ignore_at_inference = ["past_key_values"]
     attribute_map = {"num_experts": "num_local_experts"}
     base_model_tp_plan = {

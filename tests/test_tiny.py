@@ -77,3 +77,11 @@ def test_cli_writes_a_loadable_checkpoint(tmp_path, capsys):
     model = AutoModelForCausalLM.from_pretrained(tmp_path / "ckpt")
     assert model.config.model_type == "sinkmoe"
     assert torch.isfinite(model(torch.tensor([[1, 2, 3]])).logits).all()
+
+
+def test_trl_builds_a_reference_model_from_the_checkpoint(tiny_checkpoint):
+    # TRL builds the reference model (beta > 0) from the path; it must resolve an architecture outside transformers.
+    from trl.trainer.utils import create_model_from_path
+
+    model = create_model_from_path(str(tiny_checkpoint()))
+    assert type(model).__name__ == "SinkMoeForCausalLM"
