@@ -361,6 +361,9 @@ def logprob_agreement(
     N(0, sink_std) so they carry real softmax mass (random init leaves them ~0.02, where they barely matter).
     Sampling is plain multinomial at temperature 1 (no top-k/top-p) for ``new_tokens`` tokens (no early stop).
     Returns ``{"status", "max_abs", "mean_abs", "tokens"}``; differences are of natural-log probabilities.
+    On CPU the bf16 difference is exactly 0 for eager and sink_flex (measured): there every row's result is bitwise
+    independent of the sequence length (a 37-token forward equals the first 37 rows of a 40-token one), so decode and
+    full forward round identically; fp32 differs at ~1e-6 (shape-dependent GEMM blocking). On CUDA expect neither.
     """
     if preset_model not in PRESETS:
         raise ValueError(f"logprob_agreement: unknown preset {preset_model!r}; choose one of {sorted(PRESETS)}")
@@ -468,7 +471,8 @@ def markdown_attention(rows: list[Row]) -> str:
     for (backend, case, length, _), by_q in keyed.items():
         first = next(iter(by_q.values()))
         if first.status != "ok":
-            lines.append(f"| {backend} | {case} | {length} | {first.status} |" + " |" * 7)
+            # the full reason is in the JSON/CSV; the table keeps its first sentence
+            lines.append(f"| {backend} | {case} | {length} | {first.status.split('. ')[0]} |" + " |" * 7)
             continue
         cells = []
         for q, i in cols:
@@ -484,8 +488,9 @@ def markdown_logprob(rows: list[Row]) -> str:
         "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
+        status = r.status.split(". ")[0]
         lines.append(
-            f"| {r.case} | {r.backend} | {r.dtype} | {r.length} | {_fmt(r.max_abs)} | {_fmt(r.mean_abs)} | {r.status} |"
+            f"| {r.case} | {r.backend} | {r.dtype} | {r.length} | {_fmt(r.max_abs)} | {_fmt(r.mean_abs)} | {status} |"
         )
     return "\n".join(lines)
 
