@@ -14,10 +14,16 @@ logprob_agreement, main``) so ``memory_benchmark.py`` can call them:
 
 Backends: ``eager`` = transformers' gpt-oss ``eager_attention_forward`` (what users fall back to; it runs the whole
 softmax in the input dtype), ``sink_flex`` = this project's backend, ``flex_attention`` = transformers' own
-``flex_attention_forward``. The diagnostic row ``lse_rounded_to_bf16`` is *not* a backend: it takes sink_flex's
-exact fp32 (un-sinked) output and LSE and applies the sink renormalization with the LSE rounded to bf16 first,
-isolating that one step of transformers' flex (``lse = lse.to(value.dtype)`` before the renormalization) on CPU. It
-emulates one step, not transformers' kernel.
+``flex_attention_forward``. Two diagnostic rows are *not* backends: ``fp64_rounded`` is the reference rounded to the
+input dtype (the error floor of any kernel that returns that dtype), and ``lse_rounded_to_bf16`` takes sink_flex's
+exact fp32 (un-sinked) blockwise output and LSE and applies the sink renormalization with the LSE rounded to bf16
+first, isolating that one step of transformers' flex (``lse = lse.to(value.dtype)`` before the renormalization) on
+CPU. It emulates one step, not transformers' kernel (whose own output rounding and bf16 renormalization come on top).
+
+Derived columns, stated so they are not over-read: eager forms no LSE, so its ``lse`` is the logsumexp of its
+input-dtype scores and its ``scale`` is the sum of its input-dtype probabilities; sink_flex's ``lse`` is the fp32 LSE
+of the kernel its forward selects and its ``scale`` is the fp32 factor it applies (never rounded); ``fp64_rounded``'s
+``scale`` is rounded to the input dtype, hence larger than sink_flex's.
 
     python recipes/bench_numerics.py --lengths 256 1024 --dtype bf16 --out outputs/numerics
 
