@@ -136,3 +136,13 @@ def test_cli_writes_json_csv_and_tables(tmp_path, capsys):
     assert len(lines) - 1 == len(report["rows"])
     out = capsys.readouterr().out
     assert "| sink_flex | sliding16+prefix4 | 64 |" in out and "unavailable:" in out
+
+
+@pytest.mark.cuda
+def test_cuda_sink_scale_error_10x_below_transformers_flex():
+    """Issue 7's target, where both run. Never run in the session that wrote it (no GPU): unverified."""
+    case = {**CASE, "length": 1024, "window": 128, "device": "cuda", "sink_mean": 5.0}
+    flex = attention_errors("flex_attention", **case)
+    ours = attention_errors("sink_flex", **case)
+    assert flex["status"] == "ok" and ours["status"] == "ok", (flex["status"], ours["status"])
+    assert 10 * ours["errors"]["scale"][0] <= flex["errors"]["scale"][0], (ours["errors"], flex["errors"])
