@@ -26,7 +26,7 @@ def measure(backend: str, length: int, dtype) -> dict:
     from transformers import AutoModelForCausalLM
 
     sys.path.insert(0, str(ROOT / "recipes"))
-    from memory_benchmark import gpt_oss_cpu
+    from memory_benchmark import gpt_oss_cpu  # the "gpt-oss-small" preset
 
     import modeling_sinkmoe  # noqa: F401
 
