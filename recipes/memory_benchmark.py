@@ -354,7 +354,8 @@ def main(argv: list[str] | None = None) -> list[Point]:
     if args.numerics:
         from bench_numerics import main as numerics_main
 
-        numerics_main(["--lengths", *map(str, args.lengths), "--out", str(args.out / "numerics")])
+        numerics_main(["--lengths", *map(str, args.lengths), "--device", args.device,
+                       "--out", str(args.out / "numerics")])
     return points
 
 
