@@ -63,45 +63,24 @@ DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}
 # Model presets for the rollout/training agreement (config factories, as memory_benchmark's PRESETS)
 
 
+# 0.02-scale init leaves attention near uniform and logits ~0.16: nothing for the kernels to disagree on.
+TINY = dict(vocab_size=512, hidden_size=64, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4,
+            num_key_value_heads=2, head_dim=16, num_local_experts=4, num_experts_per_tok=2, sliding_window=16,
+            layer_types=["sliding_attention", "full_attention"], initializer_range=0.1)
+
+
 def sinkmoe_tiny():
     """SinkMoe with a visible prefix (4) and a sliding window (16) shorter than the default sequence (32 + 32)."""
     from modeling_sinkmoe import SinkMoeConfig
 
-    return SinkMoeConfig(
-        vocab_size=512,
-        hidden_size=64,
-        intermediate_size=64,
-        num_hidden_layers=2,
-        num_attention_heads=4,
-        num_key_value_heads=2,
-        head_dim=16,
-        num_local_experts=4,
-        num_experts_per_tok=2,
-        sliding_window=16,
-        visible_prefix_length=4,
-        layer_types=["sliding_attention", "full_attention"],
-        initializer_range=0.1,  # 0.02 leaves attention near uniform and logits ~0.16: nothing for kernels to disagree on
-    )
+    return SinkMoeConfig(**TINY, visible_prefix_length=4)
 
 
 def gpt_oss_tiny():
     """transformers' GptOss, same shape, sliding window 16 (no visible prefix: gpt-oss has none)."""
     from transformers import GptOssConfig
 
-    return GptOssConfig(
-        vocab_size=512,
-        hidden_size=64,
-        intermediate_size=64,
-        num_hidden_layers=2,
-        num_attention_heads=4,
-        num_key_value_heads=2,
-        head_dim=16,
-        num_local_experts=4,
-        num_experts_per_tok=2,
-        sliding_window=16,
-        layer_types=["sliding_attention", "full_attention"],
-        initializer_range=0.1,  # 0.02 leaves attention near uniform and logits ~0.16: nothing for kernels to disagree on
-    )
+    return GptOssConfig(**TINY)
 
 
 PRESETS = {"sinkmoe_tiny": sinkmoe_tiny, "gpt_oss_tiny": gpt_oss_tiny}

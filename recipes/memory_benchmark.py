@@ -27,24 +27,17 @@ import sys
 import time
 from pathlib import Path
 
+# The fixed CPU shape of the sink_flex issue: 4 layers alternating sliding (window 128) / full, GQA 8/2, 4 experts.
+SMALL = dict(vocab_size=2048, hidden_size=256, intermediate_size=256, num_hidden_layers=4, num_attention_heads=8,
+             num_key_value_heads=2, head_dim=32, num_local_experts=4, num_experts_per_tok=2, sliding_window=128,
+             layer_types=["sliding_attention", "full_attention"] * 2)
+
 
 def gpt_oss_cpu():
-    """The fixed CPU config of the sink_flex issue: 4 layers alternating sliding (window 128) / full, GQA 8/2."""
+    """transformers' gpt-oss at the SMALL shape: the "gpt-oss-small" preset."""
     from transformers import GptOssConfig
 
-    return GptOssConfig(
-        vocab_size=2048,
-        hidden_size=256,
-        intermediate_size=256,
-        num_hidden_layers=4,
-        num_attention_heads=8,
-        num_key_value_heads=2,
-        head_dim=32,
-        num_local_experts=4,
-        num_experts_per_tok=2,
-        sliding_window=128,
-        layer_types=["sliding_attention", "full_attention"] * 2,
-    )
+    return GptOssConfig(**SMALL)
 
 
 def gpt_oss_20b_shaped():
@@ -68,39 +61,19 @@ def gpt_oss_20b_shaped():
 
 
 def sinkmoe_small():
-    """SinkMoe at gpt-oss-small's shapes, with a 64-token always-visible prefix on its sliding layers."""
+    """SinkMoe at the SMALL shape, with a 64-token always-visible prefix on its sliding layers."""
     from modeling_sinkmoe import SinkMoeConfig
 
-    return SinkMoeConfig(
-        vocab_size=2048,
-        hidden_size=256,
-        intermediate_size=256,
-        num_hidden_layers=4,
-        num_attention_heads=8,
-        num_key_value_heads=2,
-        head_dim=32,
-        num_local_experts=4,
-        num_experts_per_tok=2,
-        sliding_window=128,
-        visible_prefix_length=64,
-        max_position_embeddings=131072,
-    )
+    return SinkMoeConfig(**SMALL, visible_prefix_length=64, max_position_embeddings=131072)
 
 
 def qwen3_small():
     """A dense Qwen3 with no sinks and full attention everywhere: what sink_flex does for models without sinks."""
     from transformers import Qwen3Config
 
-    return Qwen3Config(
-        vocab_size=2048,
-        hidden_size=256,
-        intermediate_size=512,
-        num_hidden_layers=4,
-        num_attention_heads=8,
-        num_key_value_heads=2,
-        head_dim=32,
-        max_position_embeddings=131072,
-    )
+    dense = {k: v for k, v in SMALL.items() if k not in ("num_local_experts", "num_experts_per_tok", "sliding_window",
+                                                         "layer_types")}
+    return Qwen3Config(**{**dense, "intermediate_size": 512}, max_position_embeddings=131072)
 
 
 PRESETS = {
