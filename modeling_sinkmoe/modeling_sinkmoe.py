@@ -20,6 +20,7 @@ from transformers.modeling_layers import GradientCheckpointingLayer
 from transformers.modeling_outputs import MoeCausalLMOutputWithPast, MoeModelOutputWithPast
 from transformers.modeling_utils import ALL_ATTENTION_FUNCTIONS, PreTrainedModel
 from transformers.models.mixtral.modeling_mixtral import load_balancing_loss_func
+from transformers.utils.deprecation import deprecate_kwarg
 from transformers.utils.output_capturing import OutputRecorder, capture_outputs
 
 from .configuration_sinkmoe import SinkMoeConfig
@@ -287,6 +288,7 @@ class SinkMoeModel(SinkMoePreTrainedModel):
         }
 
     @capture_outputs
+    @deprecate_kwarg("past_key_values", "5.40.0", new_name="cache")  # transformers 5 renamed it; keep old callers
     def forward(
         self,
         input_ids: torch.LongTensor | None = None,
@@ -347,6 +349,7 @@ class SinkMoeForCausalLM(SinkMoePreTrainedModel, GenerationMixin):
             model_kwargs["cache"] = self.model.new_cache()
         return super()._prepare_cache_for_generation(generation_config, model_kwargs, *args, **kwargs)
 
+    @deprecate_kwarg("past_key_values", "5.40.0", new_name="cache")
     def forward(
         self,
         input_ids: torch.LongTensor | None = None,

@@ -171,3 +171,16 @@ def test_lora_on_attention_and_experts_trains_one_step():
     moved = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
     assert any("lora_B" in n for n in moved) and moved <= trainable
     assert model(x, labels=x).loss < loss
+
+
+def test_incremental_decode_with_the_legacy_cache_kwarg_matches_a_full_forward():
+    from transformers import DynamicCache
+
+    model = small_model()
+    x = torch.randint(0, SMALL["vocab_size"], (1, 9))
+    cache = DynamicCache(config=model.config)
+    with pytest.warns(FutureWarning):  # `past_key_values` still works, renamed `cache` in transformers 5
+        model(x[:, :8], past_key_values=cache)
+    step = model(x[:, 8:], cache=cache).logits[:, -1]
+    assert cache.get_seq_length() == 9
+    torch.testing.assert_close(step, model(x, use_cache=False).logits[:, -1], rtol=1e-5, atol=1e-5)
