@@ -480,7 +480,8 @@ def markdown_logprob(rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> dict:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The CLI, validated before the first (possibly minutes-long) measurement."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument(
         "--backends",
@@ -514,7 +515,6 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", type=Path, default=Path("outputs/numerics"))
     args = parser.parse_args(argv)
 
-    # validate everything before the first (possibly minutes-long) measurement
     for backend in args.backends:
         if backend not in BACKENDS + DIAGNOSTICS:
             parser.error(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS + DIAGNOSTICS)}")
@@ -538,28 +538,18 @@ def main(argv: list[str] | None = None) -> dict:
             f"--device {args.device!r} is not available here (cpu{', cuda' if torch.cuda.is_available() else ''})"
         )
 
-    import modeling_sinkmoe  # noqa: F401  (registers sink_flex)
+    return args
 
+
+def attention_table(args) -> list[Row]:
+    """One row per (window case, length, backend, quantity)."""
     attention_rows: list[Row] = []
     for window in args.windows:
         case = "full" if window is None else f"sliding{window}+prefix{args.prefix}"
         for length in args.lengths:
             for backend in args.backends:
-                res = attention_errors(
-                    backend,
-                    args.batch,
-                    args.heads,
-                    args.kv_heads,
-                    length,
-                    args.head_dim,
-                    window,
-                    args.prefix,
-                    args.seed,
-                    args.device,
-                    args.dtype,
-                    args.sink_mean,
-                    args.sink_std,
-                )
+                res = attention_errors(backend, args.batch, args.heads, args.kv_heads, length, args.head_dim, window,
+                                       args.prefix, args.seed, args.device, args.dtype, args.sink_mean, args.sink_std)
                 if res["status"] != "ok":
                     attention_rows += [
                         Row("attention", backend, case, args.dtype, length, q, status=res["status"]) for q in QUANTITIES
@@ -571,30 +561,28 @@ def main(argv: list[str] | None = None) -> dict:
                         if q in res["errors"]
                     ]
                 print(json.dumps({"case": case, "length": length, "backend": backend, **res}), flush=True)
+    return attention_rows
 
+
+def logprob_table(args) -> list[Row]:
+    """One row per (preset, dtype, backend): rollout vs training logprobs of the same sampled tokens."""
     logprob_rows: list[Row] = []
-    if not args.skip_logprob:
-        for preset in args.presets:
-            for dtype in args.logprob_dtypes:
-                for backend in [b for b in args.backends if b in BACKENDS]:
-                    res = logprob_agreement(
-                        preset, backend, args.prompt_len, args.new_tokens, args.seed, dtype, args.device
-                    )
-                    logprob_rows.append(
-                        Row(
-                            "logprob",
-                            backend,
-                            preset,
-                            dtype,
-                            res["tokens"],
-                            "logprob",
-                            res["max_abs"],
-                            res["mean_abs"],
-                            res["status"],
-                        )
-                    )
-                    print(json.dumps({"preset": preset, "dtype": dtype, "backend": backend, **res}), flush=True)
+    for preset in args.presets:
+        for dtype in args.logprob_dtypes:
+            for backend in [b for b in args.backends if b in BACKENDS]:
+                res = logprob_agreement(preset, backend, args.prompt_len, args.new_tokens, args.seed, dtype, args.device)
+                logprob_rows.append(Row("logprob", backend, preset, dtype, res["tokens"], "logprob",
+                                        res["max_abs"], res["mean_abs"], res["status"]))
+                print(json.dumps({"preset": preset, "dtype": dtype, "backend": backend, **res}), flush=True)
+    return logprob_rows
 
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(argv)
+    import modeling_sinkmoe  # noqa: F401  (registers sink_flex)
+
+    attention_rows = attention_table(args)
+    logprob_rows = [] if args.skip_logprob else logprob_table(args)
     args.out.mkdir(parents=True, exist_ok=True)
     rows = [asdict(r) for r in attention_rows + logprob_rows]
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
