@@ -264,7 +264,7 @@ def plot(points: list[Point], path: Path) -> None:
             ax.plot(*zip(*ok, strict=True), marker="o", label=f"{key[0]} {key[1]}" + (" +ckpt" if key[2] else ""))
     ax.set(xscale="log", yscale="log", xlabel="tokens per step", ylabel="peak memory (GB)")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
