@@ -19,7 +19,6 @@ be used with this backend. Overlays that only remove keys (packed sequences, and
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -120,7 +119,7 @@ def _closure(fn) -> dict:
 
 def recognize_mask_function(fn: Callable) -> tuple[int | None, int] | None:
     """``(window, prefix)`` if ``fn`` is exactly transformers' causal / sliding-causal mask function, optionally OR-ed
-    with :func:`visible_prefix_overlay` or SinkMoe's ``prefix_mask_function``; ``None`` for anything else (then the
+    with :func:`visible_prefix_overlay` (what SinkMoe uses); ``None`` for anything else (then the
     mask_mod is evaluated on every tile). Recognition compares code objects, never behaviour, so a lookalike lambda
     is (safely) not recognized."""
     code = getattr(fn, "__code__", None)
@@ -142,13 +141,7 @@ def recognize_mask_function(fn: Callable) -> tuple[int | None, int] | None:
 
 
 def _recognize_prefix_overlay(fn) -> int | None:
-    code = getattr(fn, "__code__", None)
-    # SinkMoe's own overlay, ``(kv < p) & (kv <= q)``; looked up lazily so this module does not import the model
-    sinkmoe = sys.modules.get("modeling_sinkmoe.modeling_sinkmoe")
-    factory = getattr(sinkmoe, "prefix_mask_function", None)
-    if factory is not None and code is factory(1).__code__:
-        return _closure(fn)["prefix_length"]
-    if code is not _OUR_AND:
+    if getattr(fn, "__code__", None) is not _OUR_AND:
         return None
     parts = _closure(fn)["mask_mods"]
     prefixes = [_closure(p)["prefix"] for p in parts if getattr(p, "__code__", None) is _OUR_PREFIX]

@@ -24,6 +24,7 @@ from transformers.utils.deprecation import deprecate_kwarg
 from transformers.utils.output_capturing import OutputRecorder, capture_outputs
 
 from .configuration_sinkmoe import SinkMoeConfig
+from .masks import visible_prefix_overlay
 
 
 class SinkMoeRMSNorm(nn.Module):
@@ -251,15 +252,6 @@ class SinkMoePreTrainedModel(PreTrainedModel):
             init.copy_(module.inv_freq, module.frequencies(self.config))
 
 
-def prefix_mask_function(prefix_length: int) -> Callable:
-    """mask_mod overlay: keys before `prefix_length` stay visible to every later query (OR-ed with the window)."""
-
-    def inner(batch_idx, head_idx, q_idx, kv_idx):
-        return (kv_idx < prefix_length) & (kv_idx <= q_idx)
-
-    return inner
-
-
 class SinkMoeModel(SinkMoePreTrainedModel):
     def __init__(self, config: SinkMoeConfig):
         super().__init__(config)
@@ -281,7 +273,7 @@ class SinkMoeModel(SinkMoePreTrainedModel):
         kw = {"config": self.config, "inputs_embeds": inputs_embeds, "attention_mask": attention_mask, "cache": cache,
               "position_ids": position_ids}
         p = self.config.visible_prefix_length
-        overlay = prefix_mask_function(p) if p else None
+        overlay = visible_prefix_overlay(p) if p else None  # sink_flex recognizes it: no per-tile mask work
         return {
             "full_attention": create_causal_mask(**kw),
             "sliding_attention": create_sliding_window_causal_mask(**kw, or_mask_function=overlay),

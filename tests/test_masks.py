@@ -212,14 +212,20 @@ def test_registered_mask_function_refuses_bidirectional():
         sink_flex_mask(1, 4, 4, mask_function=masking_utils.bidirectional_mask_function, config=_cfg())
 
 
-def test_sinkmoe_prefix_overlay_is_recognized_and_means_what_we_assume():
-    from modeling_sinkmoe.modeling_sinkmoe import prefix_mask_function
+def test_sinkmoe_sliding_mask_is_recognized_as_window_plus_prefix():
+    """SinkMoe builds its sliding masks with visible_prefix_overlay, so sink_flex gets them as analytic masks."""
+    from modeling_sinkmoe import SinkMoeConfig, SinkMoeForCausalLM
 
-    overlay = prefix_mask_function(4)
-    # recognition treats it as causal AND key < p: check that on an index grid, so a change to it fails here
-    assert torch.equal(_evaluate(overlay, 30, 30), _evaluate(visible_prefix_overlay(4), 30, 30))
-    sliding = masking_utils.sliding_window_causal_mask_function(6)
-    assert recognize_mask_function(masking_utils.or_masks(sliding, overlay)) == (6, 4)
+    config = SinkMoeConfig(vocab_size=32, hidden_size=16, intermediate_size=16, num_hidden_layers=2,
+                           num_attention_heads=2, num_key_value_heads=1, sliding_window=6, visible_prefix_length=4)
+    model = SinkMoeForCausalLM(config).model
+    model.set_attn_implementation("sink_flex")
+    embeds = torch.zeros(1, 30, 16)
+    masks = model._masks(embeds, None, None, torch.arange(30)[None])
+    sliding = masks["sliding_attention"]
+    assert sliding.analytic and (sliding.window, sliding.prefix) == (6, 4)
+    assert torch.equal(_evaluate(visible_prefix_overlay(4), 30, 30) | _evaluate(
+        masking_utils.sliding_window_causal_mask_function(6), 30, 30), reference_visible(30, 30, window=6, prefix=4)[:, 0])
 
 
 @pytest.mark.parametrize("shape,window,prefix,blocks", PARAMS[::3])
