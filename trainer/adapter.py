@@ -9,9 +9,6 @@ The trainer plugs into GRPOTrainer through its public (experimental) `rollout_fu
 - `GRPOTrainer._generate_single_turn(prompt_ids, images, multimodal_fields, num_generations)`: one batched
   single-turn generate (HF `generate`, continuous batching, or vLLM server/colocate, with weight sync);
 - `GRPOTrainer._tokenizer`, `.eos_token_ids`, `._metrics[mode][name]` (lists averaged at each log);
-- `trl.trainer.utils.create_model_from_path` (builds the reference model when beta > 0) reads `config.auto_map`,
-  which configs of architectures registered with `AutoModelForCausalLM.register` (sinkmoe) lack: see
-  `patch_config_for_reference_model`;
 - the batch keys `_compute_loss` reads: `prompt_ids`/`prompt_mask` (left-padded), `completion_ids`/
   `completion_mask` (right-padded), `tool_mask`, `advantages`, `old_per_token_logps`, `ref_per_token_logps`.
 """
@@ -19,7 +16,6 @@ The trainer plugs into GRPOTrainer through its public (experimental) `rollout_fu
 from __future__ import annotations
 
 import warnings
-from types import MappingProxyType
 from typing import Any
 
 import torch
@@ -39,15 +35,6 @@ class GRPOHooks:
         # string keeps TRL on its plain-decode path, so it never parses a whole multi-turn completion as one reply.
         proxies = [{**row, "prompt": str(row.get("task_id", i))} for i, row in enumerate(inputs)]
         return super()._generate_and_score_completions(proxies)
-
-
-def patch_config_for_reference_model(model) -> None:
-    """Give the config class an empty `auto_map` so TRL 1.16 falls back to `AutoModelForCausalLM` for the reference
-    model of an Auto-registered architecture (TRL reads `config.auto_map` unguarded; transformers 5 configs only
-    have it for remote code, and only architectures outside the `transformers` namespace reach that line)."""
-    config = getattr(model, "config", None)
-    if config is not None and not hasattr(config, "auto_map"):
-        type(config).auto_map = MappingProxyType({})  # read-only: a class-level dict must not be mutated
 
 
 def current_rows(trainer) -> list[dict[str, Any]]:

@@ -87,8 +87,6 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
         if env_factory is None and args.env_id.startswith("SinkFlex/"):
             importlib.import_module("envs")  # registers the SinkFlex/* Gymnasium ids
         self.env_factory = env_factory or functools.partial(gymnasium.make, args.env_id, **args.env_kwargs)
-        if not isinstance(model, str):
-            adapter.patch_config_for_reference_model(model)
         first_env = self.env_factory()  # fail fast on a broken factory; seeds the pool
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*'rollout_func'.*experimental", category=UserWarning)
