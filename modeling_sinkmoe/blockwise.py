@@ -51,7 +51,8 @@ class _Tiles:
             q_block, kv_block = mask.BLOCK_SIZE
             self.plan = _plan(any_vis, torch.zeros_like(any_vis), q_block, kv_block, q_len, kv_len, KV_CHUNK)
             self.mods = {False: mask.mask_mod, True: mask.mask_mod}
-            self.b = torch.arange(blocks.shape[0], device=device)[:, None, None]
+            # flex calls mask_mod with the real batch index even when the tables broadcast over the batch
+            self.b = torch.arange(batch_size, device=device)[:, None, None]
             self.h = torch.zeros((), dtype=torch.long, device=device)
             self.mask = None
         else:  # dense [B|1, 1, q, kv] tensor: no sparsity, the tensor is the mask

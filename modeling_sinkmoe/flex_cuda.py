@@ -1,95 +1,298 @@
-"""FlexAttention kernel of ``sink_flex``: analytic BlockMasks (cached) and the flex call that returns the fp32 LSE.
+"""FlexAttention kernel of ``sink_flex``: one compiled region per process, cached block tables, the sink as a key.
 
-The BlockMask is built from :func:`modeling_sinkmoe.masks.block_structure` (per-tile arithmetic on window, prefix
-and offsets), never by evaluating the mask on S x S positions. It has B = H = 1 (broadcast) unless key padding makes
-the tile pattern differ per sequence; then B is the batch and tiles holding padded keys become partial, tiles that are
-all padding disappear. Fully visible tiles skip the mask_mod only when the mask is analytic (recognized transformers
-pattern); otherwise every visited tile evaluates the exact mask_mod. Broadcast masks are cached process-wide by their
-analytic key (lengths, offsets, window, prefix, device), so every layer and every training step of the same shape
-reuses one; padded or unrecognized ones are cached on the mask object, i.e. shared by the layers of one forward.
+Three ideas keep the CUDA path fused, exact and free of recompiles:
 
-Compilation happens in :mod:`modeling_sinkmoe.sink_flex` (together with the sink rescale); called uncompiled, these
-functions run on CPU too, which the tests use under ``no_grad`` (PyTorch's CPU flex path is dense and has no backward).
-Left out: score_mod biases, per-head masks, kernel-option tuning.
+* **The sink is one extra key.** K and V get one zero row at local index ``kv_len``; a score_mod sets that key's
+  score to ``s_h`` and the mask_mod makes it visible to every query. FlexAttention's own fp32 softmax then includes
+  the sink, so ``O = sum_j exp(s_j) v_j / (sum_j exp(s_j) + exp(s_h))`` is computed in fp32 inside the kernel and
+  rounded once, to the q/k/v dtype (flex has no fp32-output option, and rescaling its already rounded output would
+  round twice). The sink logits reach the kernel as an fp32 captured buffer and get their gradient from flex.
+* **The mask is data, not code.** There is one mask_mod, written inside the compiled region; everything that varies
+  between calls (offsets, window, prefix, lengths, sink position, and key padding as a per-row ``[start, end)``
+  interval of real keys) is read from two small int tensors. Full layers use a window larger than any position.
+  Padded and unpadded batches, sliding and full layers therefore trace to the same graph, and lengths are dynamic
+  (``dynamic=True``, duck sizing off so that, e.g., batch 2 and 2 KV heads are not tied).
+* **Block tables are cached by shape.** The ``[1, 1, ...]`` (batch/head-broadcast) tables come from
+  :func:`modeling_sinkmoe.masks.block_structure` and are cached process-wide by lengths, offsets, window, prefix,
+  sink and a "maybe padded" flag: a padded batch demotes fully visible tiles to partial (the mask_mod then applies
+  the per-row interval), so it reuses the tables of the next padded batch of the same length instead of rebuilding.
+
+What stays outside the single structure, each a known variant: unrecognized mask functions from transformers
+(packed sequences, custom overlays) and padding with holes are AND-ed in as an ``extra`` mask_mod (one more graph per
+overlay code); user-supplied BlockMasks bring their own tables. Dynamo still specializes sizes 0/1 and Inductor
+adds a guard ``q_len < 128`` (flex-decoding choice), so the graphs per model are at most
+{grad, no grad} x {batch 1, batch > 1} x {q_len < 128, = 128, > 128} x {analytic, overlay} (plus one per pattern of
+``requires_grad`` on q/k/v/sinks, which is fixed for a model); :data:`MAX_GRAPHS` bounds them.
+
+Never dense: called eagerly (recompile limit hit, ``torch.compiler.set_stance("force_eager")``, dynamo disabled),
+flex would materialize S x S scores. The region raises :class:`FlexNotCompiledError` instead; it is compiled with
+``fullgraph=True``, which in torch 2.13 turns "recompile limit reached" into a hard ``FailOnRecompileLimitHit``
+(reported as the same error), and the ``torch.compiler.is_compiling()`` check catches every other eager route
+without relying on torch's once-per-process warning. Uncompiled use on CPU (tests, ``no_grad`` only: PyTorch's CPU
+flex has no backward) calls :func:`flex_sink_attention` directly.
+
+Left out: score_mod biases other than the sink, per-head masks, kernel-option tuning.
 """
 
 from __future__ import annotations
 
+import functools
 from collections import OrderedDict
+from collections.abc import Callable
+from typing import NamedTuple
 
 import torch
-from torch.nn.attention.flex_attention import AuxRequest, BlockMask, flex_attention
+from torch.nn.attention.flex_attention import BlockMask, _ordered_to_dense, flex_attention
 
-from .masks import SinkFlexMask
+from .masks import MaskMod, SinkFlexMask
 
 FLEX_BLOCK = 128  # FlexAttention's default sparse block size
-_CACHE: OrderedDict[tuple, BlockMask] = OrderedDict()
-_CACHE_SIZE = 32
+NO_WINDOW = 1 << 30  # "window" of full layers: larger than any position
+UNCONSTRAINED_Q_OFFSET = 1 << 29  # with NO_WINDOW: causal AND window hold everywhere (user BlockMasks)
+MAX_GRAPHS = 32  # recompile limit of the compiled region (the known set above is at most 24 per model)
+COMPILE_BACKEND = "inductor"  # tests count graphs with the same front end and a counting backend
+_CACHE: OrderedDict[tuple, tuple[torch.Tensor, ...]] = OrderedDict()
+_CACHE_SIZE = 64
+
+
+class FlexNotCompiledError(RuntimeError):
+    """FlexAttention would run uncompiled on CUDA, i.e. densely (S x S scores): refused."""
+
+
+class FlexInputs(NamedTuple):
+    """What the compiled region reads besides q/k/v: block tables, mask data, an optional extra mask_mod."""
+
+    tables: tuple[torch.Tensor, ...]  # kv_num, kv_idx, full_kv_num, full_kv_idx, q_num, q_idx, full_q_num, full_q_idx
+    params: torch.Tensor  # int32 [7]: q_offset, kv_offset, window, prefix, q_len, kv_len, sink index (-1: none)
+    rows: torch.Tensor  # int32 [B, 2]: real (unpadded) keys of row b are local indices [start, end)
+    extra: MaskMod | None  # AND-ed in, evaluated on clamped indices; None for analytic masks
+    block: int
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Block tables
 
 
 def _ordered(dense: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Block-level dense [B, H, nq, nk] bool -> (num_blocks [B, H, nq], indices [B, H, nq, nk]), visible first."""
+    """Block-level dense [B, H, n, m] bool -> (num_blocks [B, H, n], indices [B, H, n, m]), visible first."""
     num = dense.sum(-1, dtype=torch.int32)
     idx = torch.argsort((~dense).to(torch.int32), dim=-1, stable=True).to(torch.int32)
     return num, idx
 
 
-def build_block_mask(mask: SinkFlexMask, device: torch.device | str, block: int = FLEX_BLOCK) -> BlockMask:
+def tables_from_dense(partial: torch.Tensor, full: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The 8 BlockMask tables (kv-major for the forward, q-major for the backward) from [B, H, nq, nk] bools."""
+    kv_num, kv_idx = _ordered(partial)
+    full_num, full_idx = _ordered(full)
+    q_num, q_idx = _ordered(partial.transpose(-1, -2))
+    full_q_num, full_q_idx = _ordered(full.transpose(-1, -2))
+    return kv_num, kv_idx, full_num, full_idx, q_num, q_idx, full_q_num, full_q_idx
+
+
+def tile_kinds(mask: SinkFlexMask, sink: bool, demote: bool, block: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(partial, full)`` [nq, nk] bool over the keys plus the sink slot: which tiles flex visits with the mask_mod
+    and which it visits without it. ``demote`` (padding or an extra mask_mod) makes every visited tile partial."""
     any_vis, all_vis = mask.block_structure(block, block)
-    any_vis, all_vis = any_vis.to(device)[None], all_vis.to(device)[None]  # [1, nq, nk]
-    if mask.kv_len % block:  # ragged last key block: let the mask_mod (and the kernel's bounds) handle it
-        all_vis[..., -1] = False
-    if mask.padding is not None:
-        n_kv = any_vis.shape[-1]
-        real = torch.nn.functional.pad(mask.padding.to(device), (0, n_kv * block - mask.kv_len))
-        real = real.view(-1, n_kv, block)
-        any_vis = any_vis & real.any(-1)[:, None, :]
-        all_vis = all_vis & real.all(-1)[:, None, :]
-    if mask.extra is not None:
+    kv_total = mask.kv_len + int(sink)
+    n_kv = -(-kv_total // block)
+    if n_kv > any_vis.shape[1]:  # the sink slot opens a new key block
+        any_vis = torch.nn.functional.pad(any_vis, (0, 1))
+        all_vis = torch.nn.functional.pad(all_vis, (0, 1))
+    if kv_total % block:  # ragged last key block: the kernel's bounds and the mask_mod handle it
+        all_vis[:, -1] = False
+    if sink:  # every query sees the sink; its block needs the mask_mod (it also holds padding slots or real keys)
+        any_vis[:, mask.kv_len // block] = True
+        all_vis[:, mask.kv_len // block] = False
+    if demote:
         all_vis = torch.zeros_like(all_vis)
-    partial = any_vis & ~all_vis
-    num, idx = _ordered(partial[:, None])
-    full_num, full_idx = _ordered(all_vis[:, None])
-    return BlockMask.from_kv_blocks(
-        num,
-        idx,
-        full_num,
-        full_idx,
-        BLOCK_SIZE=block,
-        mask_mod=mask.mask_mod_for(block),
-        seq_lengths=(mask.q_len, mask.kv_len),
-    )
+    return any_vis & ~all_vis, all_vis
 
 
-def block_mask_for(mask: SinkFlexMask, device: torch.device | str, block: int = FLEX_BLOCK) -> BlockMask:
-    """The BlockMask for ``mask``, cached across layers (always) and across steps (when it broadcasts over batch)."""
+def _build_tables(mask, device, sink, demote, block):
+    partial, full = tile_kinds(mask, sink, demote, block)
+    return tuple(t.to(device) for t in tables_from_dense(partial[None, None], full[None, None]))
+
+
+def block_tables(mask: SinkFlexMask, device, sink: bool, block: int = FLEX_BLOCK) -> tuple[torch.Tensor, ...]:
+    """Batch/head-broadcast tables, cached process-wide: every layer, step and padded batch of one shape shares them."""
+    demote = mask.padding is not None or mask.extra is not None
+    key = (mask.q_len, mask.kv_len, mask.q_offset, mask.kv_offset, mask.window, mask.prefix, sink, demote, block,
+           str(device))
+    if key in _CACHE:
+        _CACHE.move_to_end(key)
+        return _CACHE[key]
+    _CACHE[key] = tables = _build_tables(mask, device, sink, demote, block)
+    if len(_CACHE) > _CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return tables
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Mask data
+
+
+def padding_rows(padding: torch.Tensor) -> torch.Tensor | None:
+    """``[B, 2]`` int32 ``[start, end)`` of the real keys of each row, or None if some row has holes."""
+    kv_len = padding.shape[1]
+    idx = torch.arange(kv_len, device=padding.device)
+    start = torch.where(padding, idx, kv_len).amin(-1)
+    end = torch.where(padding, idx + 1, 0).amax(-1)
+    contiguous = padding.sum(-1) == (end - start).clamp_min(0)
+    if not bool(contiguous.all()):  # one host sync per mask (i.e. per forward and layer type)
+        return None
+    return torch.stack([torch.minimum(start, end), end], -1).to(torch.int32)
+
+
+def _padding_tensor_mod(padding: torch.Tensor) -> MaskMod:
+    def real_key(b, h, q_idx, kv_idx):
+        return padding[b, kv_idx]
+
+    return real_key
+
+
+def flex_inputs(mask: SinkFlexMask, device, sink: bool, block: int = FLEX_BLOCK) -> FlexInputs:
+    """Tables (process cache) and mask data (cached on the mask, so the layers of one forward share them)."""
     device = torch.device(device)
-    key = (mask.q_len, mask.kv_len, mask.q_offset, mask.kv_offset, mask.window, mask.prefix, block, str(device))
-    if mask.padding is None and mask.extra is None:
-        if key in _CACHE:
-            _CACHE.move_to_end(key)
-            return _CACHE[key]
-        _CACHE[key] = block_mask = build_block_mask(mask, device, block)
-        if len(_CACHE) > _CACHE_SIZE:
-            _CACHE.popitem(last=False)
-        return block_mask
-    local_key = ("flex_block_mask", *key)
-    if local_key not in mask.cache:
-        mask.cache[local_key] = build_block_mask(mask, device, block)
-    return mask.cache[local_key]
+    key = ("flex_inputs", sink, block, str(device))
+    if key not in mask.cache:
+        rows, extra = None, mask.extra
+        if mask.padding is not None:
+            padding = mask.padding.to(device)
+            rows = padding_rows(padding)
+            if rows is None:  # holes: not an interval, so the exact per-key tensor joins as an extra mask_mod
+                hole_mod = _padding_tensor_mod(padding)
+                extra = hole_mod if extra is None else _and(extra, hole_mod)
+        if rows is None:
+            rows = torch.tensor([[0, mask.kv_len]], dtype=torch.int32).expand(mask.batch_size, 2)
+        window = NO_WINDOW if mask.window is None else mask.window
+        sink_at = mask.kv_len if sink else -1
+        values = [mask.q_offset, mask.kv_offset, window, mask.prefix, mask.q_len, mask.kv_len, sink_at]
+        params = torch.tensor(values, dtype=torch.int32)
+        mask.cache[key] = FlexInputs(
+            block_tables(mask, device, sink, block), params.to(device), rows.to(device).contiguous(), extra, block
+        )
+    return mask.cache[key]
 
 
-def flex_attention_lse(
-    query: torch.Tensor, key: torch.Tensor, value: torch.Tensor, block_mask: BlockMask, scale: float
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(out [B, H, Sq, Dv] in query dtype, lse [B, H, Sq] fp32)``; GQA through ``enable_gqa``, no K/V copies."""
-    out, aux = flex_attention(
-        query,
-        key,
-        value,
-        block_mask=block_mask,
-        scale=scale,
-        enable_gqa=query.shape[1] != key.shape[1],
-        return_aux=AuxRequest(lse=True),
+def _and(first: MaskMod, second: MaskMod) -> MaskMod:
+    def both(b, h, q_idx, kv_idx):
+        return first(b, h, q_idx, kv_idx) & second(b, h, q_idx, kv_idx)
+
+    return both
+
+
+def inputs_from_block_mask(block_mask: BlockMask, batch_size: int, sink: bool) -> FlexInputs:
+    """A user BlockMask: its tables (plus the sink slot) and its mask_mod as the extra; no causal structure added."""
+    q_len, kv_len = block_mask.seq_lengths
+    partial = _ordered_to_dense(block_mask.kv_num_blocks, block_mask.kv_indices, block_mask.kv_indices.shape[-1])
+    if block_mask.full_kv_num_blocks is None:
+        full = torch.zeros_like(partial)
+    else:
+        full_idx = block_mask.full_kv_indices
+        full = _ordered_to_dense(block_mask.full_kv_num_blocks, full_idx, full_idx.shape[-1])
+    partial, full = partial.bool(), full.bool()
+    block = block_mask.BLOCK_SIZE[1]
+    if sink:
+        n_kv = -(-(kv_len + 1) // block)
+        pad = n_kv - partial.shape[-1]
+        partial, full = (torch.nn.functional.pad(t, (0, max(pad, 0))) for t in (partial, full))
+        partial[..., kv_len // block] = True
+        full[..., kv_len // block] = False
+    device = block_mask.kv_num_blocks.device
+    params = torch.tensor([UNCONSTRAINED_Q_OFFSET, 0, NO_WINDOW, 0, q_len, kv_len, kv_len if sink else -1],
+                          dtype=torch.int32, device=device)
+    rows = torch.tensor([[0, kv_len]], dtype=torch.int32, device=device).expand(batch_size, 2).contiguous()
+    return FlexInputs(tables_from_dense(partial & ~full, full), params, rows, block_mask.mask_mod, block)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The kernel call
+
+
+def _mask_mod(params: torch.Tensor, rows: torch.Tensor, extra: Callable | None) -> MaskMod:
+    """causal AND (window OR prefix) AND real key AND extra, or the sink slot; all bounds read from tensors."""
+
+    def sink_flex_mask(b, h, q_idx, kv_idx):
+        q_pos, kv_pos = q_idx + params[0], kv_idx + params[1]
+        visible = (kv_pos <= q_pos) & ((kv_pos > q_pos - params[2]) | (kv_pos < params[3]))
+        visible = visible & (kv_idx >= rows[b, 0]) & (kv_idx < rows[b, 1])
+        if extra is not None:  # kernels evaluate ragged tails and the sink slot too: keep its tensor reads in range
+            q_safe = torch.clamp(q_idx, max=params[4] - 1)
+            kv_safe = torch.clamp(kv_idx, max=params[5] - 1)
+            visible = visible & extra(b, h, q_safe, kv_safe)
+        return visible | (kv_idx == params[6])
+
+    return sink_flex_mask
+
+
+def _sink_score_mod(params: torch.Tensor, sinks: torch.Tensor) -> Callable:
+    def sink_score(score, b, h, q_idx, kv_idx):
+        return torch.where(kv_idx == params[6], sinks[h], score)
+
+    return sink_score
+
+
+def flex_sink_attention(query, key, value, inputs: FlexInputs, scale: float, sinks: torch.Tensor | None):
+    """``[B, H, Sq, Dv]`` in the q/k/v dtype (one dtype; the caller casts). ``sinks`` [H] or None (no sink slot)."""
+    score_mod = None
+    if sinks is not None:  # the zero-value sink key at local index kv_len
+        key = torch.nn.functional.pad(key, (0, 0, 0, 1))
+        value = torch.nn.functional.pad(value, (0, 0, 0, 1))
+        score_mod = _sink_score_mod(inputs.params, sinks.float())
+    block_mask = BlockMask(
+        (query.shape[2], key.shape[2]),
+        *inputs.tables,
+        BLOCK_SIZE=(inputs.block, inputs.block),
+        mask_mod=_mask_mod(inputs.params, inputs.rows, inputs.extra),
     )
-    return out, aux.lse
+    return flex_attention(
+        query, key, value, score_mod=score_mod, block_mask=block_mask, scale=scale,
+        enable_gqa=query.shape[1] != key.shape[1],
+    )
+
+
+def _compiled_region(query, key, value, inputs, scale, sinks):
+    if not torch.compiler.is_compiling():  # dynamo ran this frame eagerly: flex would be dense
+        raise FlexNotCompiledError(
+            "sink_flex: FlexAttention would run uncompiled on CUDA (dense S x S scores); refusing. Causes: "
+            "torch.compiler.set_stance('force_eager'), TORCHDYNAMO_DISABLE, or a recompile limit; "
+            f"see modeling_sinkmoe.flex_cuda (at most {MAX_GRAPHS} graphs are expected)"
+        )
+    return flex_sink_attention(query, key, value, inputs, scale, sinks)
+
+
+@functools.cache
+def compiled(backend="inductor"):
+    return torch.compile(_compiled_region, backend=backend, dynamic=True, fullgraph=True)
+
+
+def run_compiled(query, key, value, inputs: FlexInputs, scale: float, sinks):
+    """The compiled region with this module's recompile limit, duck sizing off, and a clear error past the limit."""
+    if torch.compiler.is_compiling():  # inside a user's torch.compile(model): that compile covers flex
+        return flex_sink_attention(query, key, value, inputs, scale, sinks)
+    region = compiled(COMPILE_BACKEND)
+    try:
+        with (
+            torch._dynamo.config.patch(recompile_limit=MAX_GRAPHS),
+            torch.fx.experimental._config.patch(use_duck_shape=False),
+        ):
+            return region(query, key, value, inputs, scale, sinks)
+    except torch._dynamo.exc.FailOnRecompileLimitHit as exc:
+        raise FlexNotCompiledError(
+            f"sink_flex: the compiled FlexAttention region exceeded {MAX_GRAPHS} graphs (a shape or mask pattern "
+            "outside the known set of modeling_sinkmoe.flex_cuda); running on would be uncompiled, i.e. dense. "
+            "TORCH_LOGS=recompiles shows which guard failed"
+        ) from exc
+
+
+def compiled_graph_count() -> int:
+    """Graphs dynamo holds for the compiled region (all backends), for reports and tests."""
+    return len(torch._dynamo.eval_frame._debug_get_cache_entry_list(_compiled_region))
+
+
+def block_mask(mask: SinkFlexMask, device, sink: bool = False, block: int = FLEX_BLOCK) -> BlockMask:
+    """The BlockMask flex sees for ``mask`` (without the sink slot unless ``sink``), for callers outside the region."""
+    inputs = flex_inputs(mask, device, sink, block)
+    seq_lengths = (mask.q_len, mask.kv_len + int(sink))
+    mask_mod = _mask_mod(inputs.params, inputs.rows, inputs.extra)
+    return BlockMask(seq_lengths, *inputs.tables, BLOCK_SIZE=(block, block), mask_mod=mask_mod)

@@ -5,12 +5,14 @@ eager attention with a zero-value sink logit ``s_h`` per head: ``O = sigmoid(lse
 fp32 log-sum-exp of the visible scores, mask = causal AND (sliding window OR key < p) AND padding (p is
 ``config.visible_prefix_length``, 0 for models without it). Models without sinks (``s_aux=None``) get plain attention.
 
-Kernels (see :func:`_select_kernel`): ``flex`` = compiled FlexAttention with an analytic, cached BlockMask
-(:mod:`.flex_cuda`), the default on CUDA; ``blockwise`` = exact row-block / key-chunk attention in plain PyTorch with a
+Kernels (see :func:`_select_kernel`): ``flex`` = compiled FlexAttention (:mod:`.flex_cuda`: one compiled region
+with dynamic lengths, the mask as data, cached block tables, the sink as an extra key so the output is rounded
+once; never run uncompiled on CUDA), the default on CUDA; ``blockwise`` = exact row-block / key-chunk attention in plain PyTorch with a
 recomputing backward (:mod:`.blockwise`), the default on CPU and the decode path (few queries, no grad) everywhere.
 Override with the env var ``SINK_FLEX_KERNEL=flex|blockwise|auto`` (wins) or a config attribute ``sink_flex_kernel``.
-A dense 4D tensor mask is accepted and runs on the blockwise kernel without block skipping; a BlockMask is passed
-through to flex (or its block structure drives the blockwise kernel).
+Before flex, q/k/v are cast to one dtype (:func:`common_dtype`). A dense 4D tensor mask is accepted and runs on the
+blockwise kernel without block skipping; a BlockMask's tables and mask_mod go to flex (or its block structure drives
+the blockwise kernel).
 
 Left out (each raises): attention dropout, bidirectional attention, logit softcapping and position biases; mask
 overlays that unmask keys outside causal AND (window OR prefix) are not supported (see :mod:`.masks`).
@@ -18,7 +20,6 @@ overlays that unmask keys outside causal AND (window OR prefix) are not supporte
 
 from __future__ import annotations
 
-import functools
 import os
 
 import torch
@@ -40,21 +41,42 @@ def sink_rescale(out: torch.Tensor, lse: torch.Tensor, sinks: torch.Tensor | Non
     """``out [B, H, S, D] * sigmoid(lse - s_h)`` in fp32: the sink's share of the softmax mass is removed exactly.
 
     sigmoid(lse - s) = exp(lse) / (exp(lse) + exp(s)); a row with nothing visible has lse = -inf and gives 0.
+    Used after the blockwise kernel, whose ``out`` is fp32, so the caller's cast is the only rounding. (The flex
+    kernel takes the sink as an extra key instead, see :mod:`.flex_cuda`.)
     """
     if sinks is None:
         return out
     return out.float() * torch.sigmoid(lse - sinks.float()[:, None]).unsqueeze(-1)
 
 
-def _flex_sink(query, key, value, block_mask, scale, sinks):
-    out, lse = flex_cuda.flex_attention_lse(query, key, value, block_mask, scale)
-    return sink_rescale(out, lse, sinks).to(query.dtype)
+def common_dtype(query, key, value) -> torch.dtype:
+    """The one dtype q/k/v reach flex in: autocast's dtype when autocast is on (what eager's matmuls would use; RoPE
+    leaves q/k fp32 while v comes out of an autocast linear in bf16), else the widest of the three."""
+    device = query.device.type
+    if torch.is_autocast_enabled(device):
+        return torch.get_autocast_dtype(device)
+    return torch.promote_types(torch.promote_types(query.dtype, key.dtype), value.dtype)
 
 
-@functools.cache
-def _compiled_flex_sink():
-    # One compiled region for flex + sink rescale; the LSE stays fp32 inside it.
-    return torch.compile(_flex_sink)
+def _compile_flex(device: torch.device) -> bool:
+    """Compiled FlexAttention is the CUDA kernel; on CPU flex runs uncompiled (a no_grad check of the same code)."""
+    return device.type == "cuda"
+
+
+def _flex(query, key, value, mask, scale, sinks):
+    dtype = common_dtype(query, key, value)
+    query, key, value = (t.to(dtype) for t in (query, key, value))
+    with_sink = sinks is not None
+    if isinstance(mask, BlockMask):
+        inputs = flex_cuda.inputs_from_block_mask(mask, query.shape[0], with_sink)
+    else:
+        inputs = flex_cuda.flex_inputs(mask, query.device, with_sink)
+    if _compile_flex(query.device):
+        with torch.autocast(query.device.type, enabled=False):  # q/k/v already share a dtype; the kernel is fp32
+            return flex_cuda.run_compiled(query, key, value, inputs, scale, sinks)
+    # uncompiled CPU flex, only without grad: PyTorch refuses inputs that require grad there
+    detached = (t.detach() for t in (query, key, value))
+    return flex_cuda.flex_sink_attention(*detached, inputs, scale, None if sinks is None else sinks.detach())
 
 
 def _select_kernel(module: torch.nn.Module, query: torch.Tensor, needs_grad: bool) -> str:
@@ -70,7 +92,7 @@ def _select_kernel(module: torch.nn.Module, query: torch.Tensor, needs_grad: boo
     if choice == "auto":
         decoding = query.shape[2] <= DECODE_MAX_QUERIES and not needs_grad
         return "flex" if device == "cuda" and not decoding else "blockwise"
-    if choice == "flex" and device == "cpu" and needs_grad:
+    if choice == "flex" and not _compile_flex(query.device) and needs_grad:
         raise ValueError(
             "sink_flex: the flex kernel has no backward on CPU (PyTorch refuses it); "
             f"use {KERNEL_ENV}=blockwise (the CPU default) or run under torch.no_grad()"
@@ -126,12 +148,7 @@ def sink_flex_attention_forward(
     kernel = _select_kernel(module, query, needs_grad)
 
     if kernel == "flex" and not isinstance(mask, torch.Tensor):
-        block_mask = mask if isinstance(mask, BlockMask) else flex_cuda.block_mask_for(mask, query.device)
-        if query.device.type == "cuda":
-            with torch.autocast("cuda", enabled=False):  # q/k/v keep their dtype; the LSE and sink math stay fp32
-                out = _compiled_flex_sink()(query, key, value, block_mask, scale, s_aux)
-        else:  # uncompiled CPU flex (a check of this path), only without grad: it refuses inputs that require grad
-            out = _flex_sink(query.detach(), key.detach(), value.detach(), block_mask, scale, s_aux)
+        out = _flex(query, key, value, mask, scale, s_aux)
     else:
         out, lse = blockwise_attention(query, key, value, mask, scale)
         out = sink_rescale(out, lse, s_aux).to(query.dtype)

@@ -102,34 +102,36 @@ def test_analytic_block_mask_on_cpu(window, prefix, padded):
     if padded:
         pad[1, :150] = False  # all of block 0 and part of block 1 padded for sequence 1
     mask = SinkFlexMask(b, s, s, 0, 0, window, prefix, pad if padded else None, None)
-    block_mask = flex_cuda.build_block_mask(mask, "cpu")
+    block_mask = flex_cuda.block_mask(mask, "cpu")
     dense = reference_visible(s, s, window=window, prefix=prefix, padding=pad)[:, 0]  # [B, S, S]
-    assert block_mask.kv_num_blocks.shape[:2] == ((b, 1) if padded else (1, 1))  # B = H = 1 unless padding
+    assert block_mask.kv_num_blocks.shape[:2] == (1, 1)  # B = H = 1 always: padding is data for the mask_mod
     assert torch.equal(_evaluate(block_mask.mask_mod, s, s, b), dense)  # the exact mask_mod
-    blocks = block_mask.to_dense().expand(b, -1, -1, -1)[:, 0]
+    blocks = block_mask.to_dense()[0, 0]
     full_idx = block_mask.full_kv_indices
-    full = _ordered_to_dense(block_mask.full_kv_num_blocks, full_idx, full_idx.shape[-1]).expand(b, -1, -1, -1)[:, 0]
+    full = _ordered_to_dense(block_mask.full_kv_num_blocks, full_idx, full_idx.shape[-1])[0, 0]
     n = blocks.shape[-1]
-    for bi, i, j in itertools.product(range(b), range(n), range(n)):
-        tile = dense[bi, i * 128 : (i + 1) * 128, j * 128 : (j + 1) * 128]
-        assert bool(blocks[bi, i, j]) == bool(tile.any()), (bi, i, j)  # every visible pair, no empty tile
-        if full[bi, i, j]:
-            assert tile.all() and tile.shape[1] == 128, (bi, i, j)  # full tiles skip the mask_mod; no ragged keys
+    for i, j in itertools.product(range(n), range(n)):
+        tile = dense[:, i * 128 : (i + 1) * 128, j * 128 : (j + 1) * 128]
+        if not blocks[i, j]:
+            assert not tile.any(), (i, j)  # every visible pair is in a listed tile
+        if full[i, j]:
+            assert tile.all() and tile.shape[-1] == 128 and not padded, (i, j)  # full tiles skip the mask_mod
 
 
-def test_block_mask_cache():
+def test_block_tables_cache():
     flex_cuda._CACHE.clear()
-    first = flex_cuda.block_mask_for(SinkFlexMask(1, 256, 256, 0, 0, 128, 0, None, None), "cpu")
-    again = flex_cuda.block_mask_for(SinkFlexMask(3, 256, 256, 0, 0, 128, 0, None, None), "cpu")  # next step / batch
-    other = flex_cuda.block_mask_for(SinkFlexMask(1, 256, 256, 0, 0, None, 0, None, None), "cpu")  # full layer
+    tables = lambda m: flex_cuda.block_tables(m, "cpu", sink=True)  # noqa: E731
+    first = tables(SinkFlexMask(1, 256, 256, 0, 0, 128, 0, None, None))
+    again = tables(SinkFlexMask(3, 256, 256, 0, 0, 128, 0, None, None))  # next step / batch
+    other = tables(SinkFlexMask(1, 256, 256, 0, 0, None, 0, None, None))  # full layer
     assert first is again and first is not other
     pad = torch.ones(2, 256, dtype=torch.bool)
     pad[0, :3] = False
-    padded = SinkFlexMask(2, 256, 256, 0, 0, 128, 0, pad, None)
-    assert flex_cuda.block_mask_for(padded, "cpu") is flex_cuda.block_mask_for(padded, "cpu")  # shared by layers
-    next_step = SinkFlexMask(2, 256, 256, 0, 0, 128, 0, pad.clone(), None)
-    assert flex_cuda.block_mask_for(next_step, "cpu") is not flex_cuda.block_mask_for(padded, "cpu")
-    assert len(flex_cuda._CACHE) == 2  # padded masks never enter the process-wide cache
+    padded = tables(SinkFlexMask(2, 256, 256, 0, 0, 128, 0, pad, None))
+    pad2 = torch.ones(2, 256, dtype=torch.bool)
+    pad2[1, 200:] = False
+    assert tables(SinkFlexMask(2, 256, 256, 0, 0, 128, 0, pad2, None)) is padded  # next padded batch: no rebuild
+    assert padded is not first and len(flex_cuda._CACHE) == 3
 
 
 def _visited_pairs(mask):

@@ -91,16 +91,22 @@ def test_blockwise_matches_reference_fp32(case, with_sinks, small_blocks, monkey
         assert (g_got.double() - g_want).abs().max() <= 1e-5, (name, (g_got.double() - g_want).abs().max().item())
 
 
-@pytest.mark.parametrize("case", CASES[:4], ids=[f"case{i}" for i in range(4)])
-def test_flex_kernel_uncompiled_cpu_matches_reference(case):
-    """The CUDA kernel's code (analytic BlockMask + flex + sink rescale), run uncompiled on CPU under no_grad."""
+def _flex_cpu(q, k, v, mask, sinks, dtype=None):
+    """The CUDA kernel's code (cached tables, mask data, sink as an extra key), uncompiled: CPU, no grad."""
+    inputs = flex_cuda.flex_inputs(mask, "cpu", sinks is not None)
+    detached = [t.detach() if dtype is None else t.detach().to(dtype) for t in (q, k, v)]
+    return flex_cuda.flex_sink_attention(*detached, inputs, D**-0.5, None if sinks is None else sinks.detach())
+
+
+@pytest.mark.parametrize("with_sinks", [True, False], ids=["sinks", "no-sinks"])
+@pytest.mark.parametrize("case", CASES, ids=[f"case{i}" for i in range(len(CASES))])
+def test_flex_kernel_uncompiled_cpu_matches_reference(case, with_sinks):
     b, h, hkv, sq, skv, window, prefix, left = case
     q, k, v, sinks = _inputs(b, h, hkv, sq, skv)
+    sinks = sinks if with_sinks else None
     mask, visible = _mask_for(b, sq, skv, window, prefix, _padding(b, skv, left))
     with torch.no_grad():
-        block_mask = flex_cuda.build_block_mask(mask, "cpu")
-        out, lse = flex_cuda.flex_attention_lse(q.detach(), k.detach(), v.detach(), block_mask, D**-0.5)
-        out = sink_rescale(out, lse, sinks)
+        out = _flex_cpu(q, k, v, mask, sinks)
     rows = _valid_rows(visible)
     torch.testing.assert_close(
         out.double() * rows, reference_attention(q, k, v, visible, sinks) * rows, atol=1e-5, rtol=0
@@ -120,10 +126,7 @@ def test_flex_kernel_unrecognized_mask_function_evaluates_it():
     visible = reference_visible(s, s) & (doc[:, None, :, None] == doc[:, None, None, :])
     ref = reference_attention(q, k, v, visible, sinks)
     with torch.no_grad():
-        block_mask = flex_cuda.build_block_mask(mask, "cpu")
-        out_flex = sink_rescale(
-            *flex_cuda.flex_attention_lse(q.detach(), k.detach(), v.detach(), block_mask, D**-0.5), sinks
-        )
+        out_flex = _flex_cpu(q, k, v, mask, sinks)
         out_bw = sink_rescale(*blockwise.blockwise_attention(q, k, v, mask, D**-0.5), sinks)
     torch.testing.assert_close(out_flex.double(), ref, atol=1e-5, rtol=0)
     torch.testing.assert_close(out_bw.double(), ref, atol=1e-5, rtol=0)
@@ -184,7 +187,7 @@ def test_block_mask_input_on_blockwise_kernel():
     b, h, hkv, s = 2, 4, 2, 200
     q, k, v, sinks = _inputs(b, h, hkv, s, s)
     mask, visible = _mask_for(b, s, s, 21, 3, _padding(b, s, 9))
-    block_mask = flex_cuda.build_block_mask(mask, "cpu")
+    block_mask = flex_cuda.block_mask(mask, "cpu")
     out, _ = sink_flex_attention_forward(_Module(h, hkv), q, k, v, block_mask, s_aux=sinks)
     rows = _valid_rows(visible).transpose(1, 2)
     ref = reference_attention(q, k, v, visible, sinks).transpose(1, 2)

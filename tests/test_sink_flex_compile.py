@@ -1,0 +1,247 @@
+"""The compiled flex region on CPU, with the CUDA path's compile front end: graph count over an RL call sequence,
+the hard failure instead of a dense fallback, cached tables for padded batches, tile kinds, one q/k/v dtype, and the
+sink-as-key arithmetic (forward and backward) against the fp64 oracle.
+
+Emulation: ``sink_flex._compile_flex`` is made to say "compile" on CPU, the region is compiled with dynamo's
+``CompileCounter`` backend (same front end, guards and recompile decisions as Inductor; the graph runs eagerly) and
+PyTorch's CPU-only refusal of flex backward (``_validate_device``) is lifted, so training steps run through flex too.
+What this cannot see: guards Inductor adds while lowering (e.g. ``q_len < 128``); the ``cuda`` tests count those.
+"""
+
+import itertools
+import warnings
+
+import pytest
+import torch
+import torch.nn.attention.flex_attention as torch_flex
+from sink_reference import reference_attention, reference_visible
+from test_sink_flex_models import _batch, _pair
+from torch._dynamo.testing import CompileCounter
+from transformers import DynamicCache
+
+from modeling_sinkmoe import flex_cuda, sink_flex
+from modeling_sinkmoe.masks import SinkFlexMask
+
+UNCOMPILED = "flex_attention called without torch.compile"
+
+
+@pytest.fixture
+def emulated(monkeypatch):
+    """The CUDA kernel selection and compile path on CPU; returns (counter, keys of the compiled calls)."""
+    torch._dynamo.reset()
+    flex_cuda.compiled.cache_clear()
+    counter, keys = CompileCounter(), []
+    monkeypatch.setattr(flex_cuda, "COMPILE_BACKEND", counter)
+    monkeypatch.setattr(sink_flex, "_compile_flex", lambda device: True)
+    monkeypatch.setattr(torch_flex, "_validate_device", lambda *a: None)
+    monkeypatch.setenv("SINK_FLEX_KERNEL", "flex")
+    real = flex_cuda.run_compiled
+
+    def spy(q, k, v, inputs, scale, sinks):
+        grads = tuple(t is not None and t.requires_grad for t in (q, k, v, sinks))
+        n_q, n_kv = inputs.tables[0].shape[-1], inputs.tables[1].shape[-1]  # dims dynamo specializes at 1
+        overlay = None if inputs.extra is None else inputs.extra.__code__
+        keys.append((torch.is_grad_enabled(), grads, q.shape[0] == 1, n_q == 1, n_kv == 1, overlay))
+        return real(q, k, v, inputs, scale, sinks)
+
+    monkeypatch.setattr(flex_cuda, "run_compiled", spy)
+    yield counter, keys
+    torch._dynamo.reset()
+    flex_cuda.compiled.cache_clear()
+
+
+def _padded(seq, pads, seed):
+    ids = torch.randint(0, 128, (len(pads), seq), generator=torch.Generator().manual_seed(seed))
+    attn = torch.ones_like(ids)
+    for row, pad in enumerate(pads):
+        attn[row, :pad] = 0
+    return ids, attn
+
+
+def _rl_sequence(model):
+    """Rollout prefill + multi-turn continuation, old-policy scoring, training steps: varying lengths, padded and
+    unpadded, batch 1 and 4, grad and no grad, packed rows (an overlay); every model call hits sliding and full."""
+    lengths = set()
+    with torch.no_grad():
+        for seq, pads in ((150, (0, 7, 30, 12)), (170, (3, 0, 0, 41))):  # prefill of a group, then a second turn
+            ids, attn = _padded(seq, pads, seq)
+            cache = DynamicCache(config=model.config)
+            model(input_ids=ids, attention_mask=attn, past_key_values=cache, use_cache=True)
+            more, _ = _padded(40, (0, 0, 0, 0), seq + 1)
+            model(input_ids=more, attention_mask=torch.cat([attn, torch.ones_like(more)], 1), past_key_values=cache)
+            lengths |= {seq, seq + 40}
+        for seq, pads in ((230, (0, 5, 60, 9)), (301, (0, 0, 0, 0))):  # scoring with the old policy / reference
+            model(*_padded(seq, pads, seq))
+            lengths.add(seq)
+    for seq, pads in ((230, (0, 33)), (260, (0, 0)), (301, (17, 2)), (170, (0,)), (199, (0,))):  # training steps
+        ids, attn = _padded(seq, pads, seq)
+        model(input_ids=ids, attention_mask=attn, labels=ids).loss.backward()
+        lengths.add(seq)
+    for docs in ((90, 110), (130, 70, 60)):  # padding-free packed rows (position_ids restart per document)
+        position_ids = torch.cat([torch.arange(n) for n in docs])[None]
+        ids = torch.randint(0, 128, position_ids.shape, generator=torch.Generator().manual_seed(len(docs)))
+        model(input_ids=ids, position_ids=position_ids, labels=ids).loss.backward()
+        lengths.add(sum(docs))
+    return lengths
+
+
+def test_rl_call_sequence_compiles_a_bounded_known_set_of_graphs(emulated):
+    counter, keys = emulated
+    _, model = _pair("gpt_oss")  # sliding-8 and full layers, sinks
+    torch_flex._WARNINGS_SHOWN.discard("flex_attention_performance")
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=UNCOMPILED)  # an eager flex call would raise here
+        lengths = _rl_sequence(model)
+    assert len(lengths) >= 8 and len(keys) >= 20
+    # one graph per combination of what dynamo may specialize (grad mode, requires_grad, sizes 1, overlay code),
+    # none for lengths, padding, offsets or the layer type
+    assert counter.frame_count == len(set(keys)), (counter.frame_count, sorted(set(keys), key=str))
+    assert counter.frame_count <= 6
+    assert flex_cuda.compiled_graph_count() == counter.frame_count
+    before = counter.frame_count
+    _rl_sequence(model)  # a second epoch: nothing new
+    assert counter.frame_count == before
+
+
+def test_emulated_compiled_path_matches_eager_with_gradients(emulated):
+    eager, ours = _pair("sinkmoe")  # prefix 3 on sliding layers
+    ids, attn, labels = _batch(seq=150, left_pad=20)
+    out_e = eager(input_ids=ids, attention_mask=attn, labels=labels)
+    out_o = ours(input_ids=ids, attention_mask=attn, labels=labels)
+    valid = attn.bool()
+    torch.testing.assert_close(out_o.logits[valid], out_e.logits[valid], atol=1e-5, rtol=0)
+    out_e.loss.backward()
+    out_o.loss.backward()
+    grads = dict(ours.named_parameters())
+    for name, p in eager.named_parameters():
+        if p.grad is not None:
+            torch.testing.assert_close(grads[name].grad, p.grad, atol=1e-5, rtol=0, msg=lambda m, n=name: f"{n}: {m}")
+    assert emulated[0].frame_count == 1
+
+
+def _call(q, k, v, mask, sinks):
+    inputs = flex_cuda.flex_inputs(mask, "cpu", sinks is not None)
+    return flex_cuda.run_compiled(q, k, v, inputs, 16**-0.5, sinks)
+
+
+def test_eager_flex_is_a_hard_error_not_a_dense_fallback(emulated):
+    q, k, v = (torch.randn(2, 4, 200, 16) for _ in range(3))
+    mask = SinkFlexMask(2, 200, 200, 0, 0, None, 0, None, None)
+    with torch.compiler.set_stance("force_eager"), pytest.raises(flex_cuda.FlexNotCompiledError, match="uncompiled"):
+        _call(q, k, v, mask, torch.zeros(4))
+
+
+def test_recompile_limit_is_a_hard_error(emulated, monkeypatch):
+    monkeypatch.setattr(flex_cuda, "MAX_GRAPHS", 2)
+    mask = SinkFlexMask(2, 200, 200, 0, 0, None, 0, None, None)
+    for dtype in (torch.float32, torch.float64):  # two graphs: the limit
+        _call(*(torch.randn(2, 4, 200, 16, dtype=dtype) for _ in range(3)), mask, torch.zeros(4))
+    with pytest.raises(flex_cuda.FlexNotCompiledError, match="exceeded 2 graphs"):
+        _call(*(torch.randn(2, 4, 200, 16, dtype=torch.bfloat16) for _ in range(3)), mask, torch.zeros(4))
+
+
+def test_padded_batches_reuse_cached_tables(monkeypatch):
+    """A padded RL batch builds its tables once per layer type, and the next padded batch of that length none."""
+    flex_cuda._CACHE.clear()
+    builds = []
+    real = flex_cuda._build_tables
+    monkeypatch.setattr(flex_cuda, "_build_tables", lambda *a: builds.append(a[1:]) or real(*a))
+    monkeypatch.setenv("SINK_FLEX_KERNEL", "flex")
+    eager, ours = _pair("gpt_oss")
+    with torch.no_grad():
+        for step, pads in enumerate(((0, 7, 30), (12, 0, 55), (3, 3, 0))):
+            ids, attn = _padded(200, pads, step)
+            logits = ours(input_ids=ids, attention_mask=attn).logits
+            want = eager(input_ids=ids, attention_mask=attn).logits
+            torch.testing.assert_close(logits[attn.bool()], want[attn.bool()], atol=1e-5, rtol=0)
+            assert len(builds) == 2, (step, builds)  # sliding + full, built at step 0 only
+        ours(*_padded(200, (0, 0, 0), 9))  # unpadded: full tiles skip the mask_mod, its own tables
+    assert len(builds) == 4 and all(t[0].shape[:2] == (1, 1) for t in flex_cuda._CACHE.values())
+
+
+def _dense_mod(inputs, b, q_len, kv_len):
+    mod = flex_cuda._mask_mod(inputs.params, inputs.rows, inputs.extra)
+    grid = (torch.arange(b)[:, None, None], torch.zeros((), dtype=torch.long),
+            torch.arange(q_len)[None, :, None], torch.arange(kv_len)[None, None, :])
+    return torch.broadcast_to(mod(*grid), (b, q_len, kv_len))
+
+
+TILE_CASES = list(itertools.product(
+    [(300, 300, 0), (3, 300, 297), (40, 256, 216), (256, 256, 0), (255, 255, 0)],  # q_len, kv_len, q_offset
+    [None, 37, 128],  # window
+    [0, 130],  # prefix
+    [None, (0, 150), (5, 40)],  # padding of row 1 (start, end) or none
+    [True, False],  # sink slot
+))
+
+
+@pytest.mark.parametrize("shape,window,prefix,pad,sink", TILE_CASES)
+def test_tile_kinds_against_dense_mask_mod_on_every_tile(shape, window, prefix, pad, sink):
+    """Unlisted tiles hold no visible pair and "full" tiles (no mask_mod on CUDA) are entirely visible, for every
+    row of the batch, with the mask_mod evaluated densely; the mask_mod itself equals the oracle."""
+    q_len, kv_len, q_off = shape
+    padding = None
+    if pad is not None:
+        padding = torch.ones(2, kv_len, dtype=torch.bool)
+        padding[1, : pad[0]] = False
+        padding[1, min(pad[1], kv_len):] = False
+    mask = SinkFlexMask(2, q_len, kv_len, q_off, 0, window, prefix, padding, None)
+    inputs = flex_cuda.flex_inputs(mask, "cpu", sink)
+    total = kv_len + int(sink)
+    dense = _dense_mod(inputs, 2, q_len, total)
+    want = reference_visible(q_len, kv_len, q_off, 0, window, prefix, padding)[:, 0]
+    assert torch.equal(dense[..., :kv_len], want.expand(2, -1, -1))
+    if sink:
+        assert dense[..., kv_len].all()
+    kv_num, kv_idx, full_num, full_idx = inputs.tables[:4]
+    partial = torch_flex._ordered_to_dense(kv_num, kv_idx, kv_idx.shape[-1])[0, 0].bool()
+    full = torch_flex._ordered_to_dense(full_num, full_idx, full_idx.shape[-1])[0, 0].bool()
+    bs = flex_cuda.FLEX_BLOCK
+    assert partial.shape == (-(-q_len // bs), -(-total // bs)) and not (partial & full).any()
+    for i, j in itertools.product(range(partial.shape[0]), range(partial.shape[1])):
+        tile = dense[:, i * bs : (i + 1) * bs, j * bs : (j + 1) * bs]
+        if not (partial[i, j] or full[i, j]):
+            assert not tile.any(), ("skipped tile has visible pairs", i, j)
+        if full[i, j]:
+            assert tile.all() and tile.shape[-1] == bs, ("full tile is not entirely visible", i, j)
+    # the transposed tables (backward) list the same tiles
+    q_tab = torch_flex._ordered_to_dense(inputs.tables[4], inputs.tables[5], inputs.tables[5].shape[-1])[0, 0]
+    assert torch.equal(q_tab.bool().T, partial)
+
+
+def test_qkv_reach_flex_in_one_dtype_under_autocast(monkeypatch):
+    """fp32 weights under bf16 autocast: RoPE leaves q/k fp32, v comes out bf16; flex must see one dtype."""
+    monkeypatch.setenv("SINK_FLEX_KERNEL", "flex")
+    seen = []
+    real = flex_cuda.flex_sink_attention
+    monkeypatch.setattr(flex_cuda, "flex_sink_attention", lambda q, k, v, *a: seen.append((q.dtype, k.dtype, v.dtype))
+                        or real(q, k, v, *a))
+    _, ours = _pair("gpt_oss")
+    ids, attn, _ = _batch(seq=40, left_pad=5)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        ours(input_ids=ids, attention_mask=attn)
+    assert seen and set(seen) == {(torch.bfloat16,) * 3}
+    assert sink_flex.common_dtype(torch.ones(1), torch.ones(1), torch.ones(1, dtype=torch.bfloat16)) == torch.float32
+
+
+@pytest.mark.parametrize("window,pad", [(None, 0), (37, 23)])
+def test_sink_as_extra_key_is_exact_in_fp64_with_gradients(emulated, window, pad):
+    """The kernel's arithmetic (zero-value sink key, score_mod, dsink through flex) against the oracle, in fp64."""
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(2, 4, 300, 16, generator=g, dtype=torch.float64).requires_grad_() for _ in range(3))
+    k2, v2 = k[:, :2].detach().requires_grad_(), v[:, :2].detach().requires_grad_()  # GQA 4/2
+    sinks = (torch.randn(4, generator=g, dtype=torch.float64) * 2).requires_grad_()
+    padding = torch.ones(2, 300, dtype=torch.bool)
+    padding[1, :pad] = False
+    mask = SinkFlexMask(2, 300, 300, 0, 0, window, 5, padding if pad else None, None)
+    inputs = flex_cuda.flex_inputs(mask, "cpu", True)
+    out = flex_cuda.run_compiled(q, k2, v2, inputs, 0.25, sinks)
+    visible = reference_visible(300, 300, window=window, prefix=5, padding=padding)
+    ref = reference_attention(q, k2, v2, visible, sinks, scale=0.25)
+    rows = visible.any(-1, keepdim=True)
+    torch.testing.assert_close(out * rows, ref * rows, atol=1e-6, rtol=0)
+    grad = torch.randn(ref.shape, generator=g, dtype=torch.float64)
+    got = torch.autograd.grad((out * grad * rows).sum(), [q, k2, v2, sinks])
+    want = torch.autograd.grad((ref * grad * rows).sum(), [q, k2, v2, sinks])
+    for name, a, b in zip("qkvs", got, want, strict=True):
+        assert (a - b).abs().max() < 1e-5, (name, (a - b).abs().max().item())
