@@ -179,14 +179,25 @@ def test_packed_sequences_match_eager(arch):
 
 
 def test_cpu_autocast_bf16_training_step():
-    """TRL/accelerate bf16 on CPU autocasts the projections; the kernel keeps its fp32 tiles and stays exact."""
+    """TRL/accelerate bf16 on CPU autocasts the projections; the kernel keeps its fp32 tiles and stays exact. The
+    tolerance is one that a model whose sinks are dropped (s_h = -30: no mass) misses by a wide margin."""
     eager, ours = _pair("gpt_oss")
     ids, attn, labels = _batch()
+    valid = attn.bool()
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        loss_e = eager(input_ids=ids, attention_mask=attn, labels=labels).loss
-        loss_o = ours(input_ids=ids, attention_mask=attn, labels=labels).loss
-    loss_o.backward()
-    assert torch.isfinite(loss_o) and abs(loss_o.item() - loss_e.item()) < 0.05 * loss_e.item()
+        out_e = eager(input_ids=ids, attention_mask=attn, labels=labels)
+        out_o = ours(input_ids=ids, attention_mask=attn, labels=labels)
+    out_o.loss.backward()
+    err = (out_o.logits[valid].float() - out_e.logits[valid].float()).abs().mean().item()
+    with torch.no_grad():
+        for layer in ours.model.layers:
+            layer.self_attn.sinks.fill_(-30.0)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            dropped = ours(input_ids=ids, attention_mask=attn).logits
+    err_dropped = (dropped[valid].float() - out_e.logits[valid].float()).abs().mean().item()
+    tol = 0.03  # measured: 0.018 with sinks, 0.17 with them dropped (mean |logit difference| to eager-bf16)
+    assert err < tol < err_dropped / 3, (err, err_dropped)
+    assert torch.isfinite(out_o.loss) and abs(out_o.loss.item() - out_e.loss.item()) < 0.01 * out_e.loss.item()
     assert all(torch.isfinite(p.grad).all() for p in ours.parameters() if p.grad is not None)
 
 
