@@ -3,8 +3,10 @@ sequences it scores are the episodes' token sequences, token for token.
 
 Buffer: 2 tasks x G=3 episodes of 1 or 3 turns (unequal lengths), `num_iterations=2` (the second step reuses the
 buffer with updated weights, so ratios move off 1 and get clipped), beta > 0 with a reference model. The hand
-computation runs each sequence alone (no padding) through plain `forward` + `log_softmax` with the weights the
-trainer had at each step; it shares no code with TRL or trainer/.
+computation runs each sequence alone (no padding) through plain eager `forward` + `log_softmax` with the weights the
+trainer had at each step; it shares no code with TRL or trainer/, and its loss mask comes from the replies the
+rollout worker's generate calls returned (recorded), not from the episodes' env_mask. The trainer runs once with
+eager and once with sink_flex attention.
 Tolerance: float32 with left padding and a fused LM head in the trainer vs unpadded plain forwards here (agreement
 about 1e-5 relative); the KL term alone is larger than the loss and 40+ tokens are clipped, so a missing term, a
 missing clip or a wrong normalizer shows.
@@ -48,10 +50,21 @@ def sequence_logps(model, ids, start):
     return logp[start - 1:]
 
 
-@pytest.fixture(scope="module")
-def run(tiny_checkpoint, tmp_path_factory):
+def sampled_mask(episode, replies) -> list[int]:
+    """1 where a token was returned by a generate call (recorded at the worker), 0 elsewhere: built from what the
+    policy sampled, not from the episode's own env_mask."""
+    ids, mask = episode.token_ids, [0] * len(episode.token_ids)
+    for prompt, reply in replies:
+        n = len(prompt)
+        if ids[:n] == prompt and reply and ids[n : n + len(reply)] == reply[: len(ids) - n]:
+            mask[n : n + len(reply)] = [1] * len(ids[n : n + len(reply)])
+    return mask
+
+
+@pytest.fixture(scope="module", params=["eager", "sink_flex"])
+def run(request, tiny_checkpoint, tmp_path_factory):
     path = tiny_checkpoint()
-    model = AutoModelForCausalLM.from_pretrained(path, attn_implementation="eager")
+    model = AutoModelForCausalLM.from_pretrained(path, attn_implementation=request.param)
     tokenizer = AutoTokenizer.from_pretrained(path)
     args = MultiTurnGRPOConfig(
         output_dir=str(tmp_path_factory.mktemp("loss")), per_device_train_batch_size=2 * G, num_generations=G,
@@ -71,21 +84,31 @@ def run(tiny_checkpoint, tmp_path_factory):
         return loss
 
     trainer.compute_loss = recording
+    replies = []
+    generate = trainer.rollout_worker.generate
+
+    def recording_generate(prompts):
+        ids, logprobs = generate(prompts)
+        replies.extend((list(p), list(r)) for p, r in zip(prompts, ids, strict=True))
+        return ids, logprobs
+
+    trainer.rollout_worker.generate = recording_generate
     trainer.train()
-    return trainer, calls, path
+    return trainer, calls, path, [sampled_mask(e, replies) for e in trainer.last_episodes]
 
 
 def test_scored_sequences_are_the_episodes(run):
-    trainer, calls, _ = run
+    trainer, calls, _, masks = run
     episodes = trainer.last_episodes
-    expected = sorted((e.token_ids, [0] * len(e.prompt_ids) + e.env_mask) for e in episodes)
+    expected = sorted((e.token_ids, m) for e, m in zip(episodes, masks, strict=True))
+    assert all(sum(m) > 0 for m in masks)
     for call in calls:
         assert sorted(scored_sequences(call["inputs"])) == expected
     assert len({len(e) for e in episodes}) > 1 and {e.turns for e in episodes} == {1, 3}
 
 
 def test_loss_matches_hand_computation(run):
-    trainer, calls, path = run
+    trainer, calls, path, masks = run
     episodes = trainer.last_episodes
     assert len(calls) == 2 and len(episodes) == 2 * G
 
@@ -102,8 +125,9 @@ def test_loss_matches_hand_computation(run):
 
     for model_at_step, call in ((old, calls[0]), (new, calls[1])):
         total, tokens, clipped = 0.0, 0, 0
-        for e, a in zip(episodes, advantages, strict=True):
-            start, mask = len(e.prompt_ids), torch.tensor(e.env_mask, dtype=torch.bool)
+        for e, a, sampled in zip(episodes, advantages, masks, strict=True):
+            start = len(e.prompt_ids)
+            mask = torch.tensor(sampled[start:], dtype=torch.bool)
             logp = sequence_logps(model_at_step, e.token_ids, start)
             logp_old = sequence_logps(old, e.token_ids, start)
             logp_ref = sequence_logps(ref, e.token_ids, start)
