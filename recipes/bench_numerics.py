@@ -147,19 +147,14 @@ def _run_eager(q, k, v, sinks, window, prefix, scale):
 
 
 def _sink_flex_lse(module, q, k, v, window, scale):
-    """The LSE of the kernel sink_flex's forward picks for these inputs (blockwise on CPU, flex on CUDA)."""
-    from modeling_sinkmoe import flex_cuda
+    """Diagnostic LSE for the lse/scale columns: the blockwise kernel's fp32 LSE on the same inputs. The blockwise
+    kernel (the CPU default) uses exactly this LSE; the CUDA flex kernel folds the sink into its own softmax as an
+    extra key and exposes no un-sinked LSE, so on CUDA these two columns describe the blockwise kernel."""
     from modeling_sinkmoe.blockwise import blockwise_attention
-    from modeling_sinkmoe.sink_flex import _as_mask, _select_kernel
+    from modeling_sinkmoe.sink_flex import _as_mask
 
-    mask = _as_mask(None, module, q, k, window)
     with torch.no_grad():
-        if _select_kernel(module, q, needs_grad=True) == "flex":  # CUDA; compiled as in the forward
-            out, lse = torch.compile(flex_cuda.flex_attention_lse)(
-                q, k, v, flex_cuda.block_mask_for(mask, q.device), scale
-            )
-        else:
-            out, lse = blockwise_attention(q, k, v, mask, scale)
+        out, lse = blockwise_attention(q, k, v, _as_mask(None, module, q, k, window), scale)
     return out, lse.float()
 
 

@@ -49,25 +49,45 @@ def test_reference_matches_dense_softmax_with_sink(window):
     torch.testing.assert_close(out, oracle_attention(q, k, v, visible, sinks, 16**-0.5), rtol=0, atol=1e-12)
 
 
+def _backend_error_vs_oracle(sink_mean=0.0):
+    """sink_flex's own forward on the benchmark's rounded inputs, against the tests' fp64 oracle (not the benchmark's
+    arithmetic): (max, mean) abs output error, and the same for the oracle rounded to bf16 (the floor)."""
+    from modeling_sinkmoe.sink_flex import sink_flex_attention_forward
+
+    b, h, hkv, s, d = CASE["batch"], CASE["heads"], CASE["kv_heads"], CASE["length"], CASE["head_dim"]
+    q, k, v, sinks, _ = make_inputs(b, h, hkv, s, d, 0, torch.bfloat16, "cpu", sink_mean=sink_mean)
+    visible = reference_visible(s, s, window=CASE["window"], prefix=CASE["prefix"])
+    ref = oracle_attention(q, k, v, visible, sinks, d**-0.5).transpose(1, 2)
+    module = type("M", (), {"config": type("C", (), {"visible_prefix_length": CASE["prefix"]})()})()
+    with torch.no_grad():
+        out, _ = sink_flex_attention_forward(module, q, k, v, None, scaling=d**-0.5, sliding_window=CASE["window"],
+                                             s_aux=sinks)
+    err, floor = (out.double() - ref).abs(), (ref.to(torch.bfloat16).double() - ref).abs()
+    return (err.max().item(), err.mean().item()), (floor.max().item(), floor.mean().item())
+
+
 def test_sink_flex_bf16_error_within_issue3_standard_of_eager():
     eager = attention_errors("eager", **CASE)["errors"]
     ours = attention_errors("sink_flex", **CASE)["errors"]
-    floor = attention_errors("fp64_rounded", **CASE)["errors"]
+    (own_max, own_mean), (floor_max, floor_mean) = _backend_error_vs_oracle()
+    # the benchmark reports the backend's error, measured here independently against the tests' oracle
+    assert ours["out"][0] == pytest.approx(own_max, rel=1e-6) and ours["out"][1] == pytest.approx(own_mean, rel=1e-6)
     for q in ("out", "dq", "dk", "dv", "dsink"):
         for i in (0, 1):  # max and mean
             assert ours[q][i] <= 1.5 * eager[q][i], (q, ours[q], eager[q])
     # sink_flex computes in fp32 and rounds once: its output error is the bf16 rounding floor (measured: equal)
-    assert ours["out"][0] <= 1.01 * floor["out"][0]
-    assert ours["lse"][0] < 1e-5 and ours["scale"][0] < 1e-6  # fp32 LSE / scale (measured ~5e-7, ~1e-7)
+    assert own_max <= 1.01 * floor_max and own_mean <= 1.01 * floor_mean, (own_max, own_mean, floor_max, floor_mean)
+    assert eager["out"][1] > 1.5 * floor_mean  # the test can tell a worse kernel from the floor
 
 
-def test_lse_rounded_to_bf16_has_larger_sink_scale_error():
+def test_lse_rounded_to_bf16_has_larger_error():
     # sinks near the LSE (mean 5 for ~log(32) + 0.5 visible mass) are where the sink scale matters most
-    ours = attention_errors("sink_flex", **CASE, sink_mean=5.0)["errors"]
+    (_, own_mean), (_, floor_mean) = _backend_error_vs_oracle(sink_mean=5.0)
     rounded = attention_errors("lse_rounded_to_bf16", **CASE, sink_mean=5.0)["errors"]
-    # measured at this case: scale max error ~2e4x sink_flex's, output mean error ~1.8x (assert 1000x and 1.3x)
-    assert rounded["scale"][0] > 1000 * ours["scale"][0], (rounded["scale"], ours["scale"])
-    assert rounded["out"][1] > 1.3 * ours["out"][1], (rounded["out"], ours["out"])
+    ours = attention_errors("sink_flex", **CASE, sink_mean=5.0)["errors"]
+    # both against the fp64 reference: rounding the LSE first costs ~1.8x the output mean error (assert 1.3x)
+    assert rounded["out"][1] > 1.3 * own_mean and own_mean <= 1.01 * floor_mean, (rounded["out"], own_mean)
+    assert ours["out"][1] == pytest.approx(own_mean, rel=1e-6)
 
 
 def test_flex_attention_reports_unavailable_on_cpu():
