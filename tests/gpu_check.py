@@ -5,7 +5,10 @@
 
 The table uses the fixed GptOss config of recipes/memory_benchmark.py (4 layers, sliding 128 / full, GQA 8/2) in
 bf16, batch 1, one forward + backward with labels after one warm-up step (so compilation is not timed), and reports
-``torch.cuda.max_memory_allocated`` during the step minus the memory allocated before it. Points that would start
+``torch.cuda.max_memory_allocated`` during the step minus the memory allocated before it, the number of graphs the
+compiled flex region holds in this process so far (``flex_cuda.compiled_graph_count``; lengths are dynamic, so it
+should stay at 1-2 across all lengths) and how many flex calls ran uncompiled (the "without torch.compile" warning,
+counted per call; must be 0, and sink_flex refuses such calls with ``FlexNotCompiledError``). Points that would start
 after ``--budget`` seconds are skipped, an OOM is reported and the next point still runs. Paste the output in notes.
 """
 
@@ -22,15 +25,23 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def measure(backend: str, length: int, dtype) -> dict:
+    import warnings
+
     import torch
+    import torch.nn.attention.flex_attention as torch_flex
     from transformers import AutoModelForCausalLM
 
     sys.path.insert(0, str(ROOT / "recipes"))
     from memory_benchmark import gpt_oss_cpu  # the "gpt-oss-small" preset
 
     import modeling_sinkmoe  # noqa: F401
+    from modeling_sinkmoe import flex_cuda
 
     torch.manual_seed(0)
+    torch_flex._WARNINGS_SHOWN.discard("flex_attention_performance")  # count every uncompiled call, not the first
+    caught = warnings.catch_warnings(record=True)
+    seen = caught.__enter__()
+    warnings.simplefilter("always")
     model = AutoModelForCausalLM.from_config(gpt_oss_cpu(), attn_implementation=backend, dtype=dtype).cuda().train()
     ids = torch.randint(0, model.config.vocab_size, (1, length), device="cuda")
     try:
@@ -44,13 +55,21 @@ def measure(backend: str, length: int, dtype) -> dict:
         torch.cuda.synchronize()
         step = time.perf_counter() - start
         peak = (torch.cuda.max_memory_allocated() - before) / 2**30
-        return {"status": "ok", "peak_gb": round(peak, 3), "step_s": round(step, 3), "tok_s": round(length / step)}
+        return {"status": "ok", "peak_gb": round(peak, 3), "step_s": round(step, 3), "tok_s": round(length / step),
+                "graphs": flex_cuda.compiled_graph_count(), "uncompiled": _uncompiled(seen)}
     except torch.OutOfMemoryError:
-        return {"status": "oom"}
+        return {"status": "oom", "graphs": flex_cuda.compiled_graph_count(), "uncompiled": _uncompiled(seen)}
+    except flex_cuda.FlexNotCompiledError as exc:
+        return {"status": f"refused: {str(exc)[:60]}", "uncompiled": _uncompiled(seen) + 1}
     finally:
+        caught.__exit__(None, None, None)
         del model, ids
         gc.collect()
         torch.cuda.empty_cache()
+
+
+def _uncompiled(records) -> int:
+    return sum("flex_attention called without torch.compile" in str(w.message) for w in records)
 
 
 def main() -> int:
@@ -83,9 +102,11 @@ def main() -> int:
             result = measure(backend, length, torch.bfloat16)
             rows.append((backend, length, result))
             print(backend, length, result, flush=True)
-    print("\n| backend | tokens | peak - before (GiB) | step (s) | tokens/s | status |\n|---|---|---|---|---|---|")
+    print("\n| backend | tokens | peak - before (GiB) | step (s) | tokens/s | compiled flex graphs (process) "
+          "| uncompiled flex calls | status |\n|---|---|---|---|---|---|---|---|")
     for backend, length, r in rows:
-        cells = [backend, length, r.get("peak_gb", "-"), r.get("step_s", "-"), r.get("tok_s", "-"), r["status"]]
+        cells = [backend, length, r.get("peak_gb", "-"), r.get("step_s", "-"), r.get("tok_s", "-"),
+                 r.get("graphs", "-"), r.get("uncompiled", "-"), r["status"]]
         print("| " + " | ".join(str(c) for c in cells) + " |")
     print(f"\ntotal {time.time() - t0:.0f} s")
     return rc

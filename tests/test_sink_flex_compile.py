@@ -50,36 +50,37 @@ def emulated(monkeypatch):
     flex_cuda.compiled.cache_clear()
 
 
-def _padded(seq, pads, seed):
+def _padded(seq, pads, seed, device="cpu"):
     ids = torch.randint(0, 128, (len(pads), seq), generator=torch.Generator().manual_seed(seed))
     attn = torch.ones_like(ids)
     for row, pad in enumerate(pads):
         attn[row, :pad] = 0
-    return ids, attn
+    return ids.to(device), attn.to(device)
 
 
-def _rl_sequence(model):
+def _rl_sequence(model, device="cpu"):
     """Rollout prefill + multi-turn continuation, old-policy scoring, training steps: varying lengths, padded and
     unpadded, batch 1 and 4, grad and no grad, packed rows (an overlay); every model call hits sliding and full."""
     lengths = set()
     with torch.no_grad():
         for seq, pads in ((150, (0, 7, 30, 12)), (170, (3, 0, 0, 41))):  # prefill of a group, then a second turn
-            ids, attn = _padded(seq, pads, seq)
+            ids, attn = _padded(seq, pads, seq, device)
             cache = DynamicCache(config=model.config)
             model(input_ids=ids, attention_mask=attn, past_key_values=cache, use_cache=True)
-            more, _ = _padded(40, (0, 0, 0, 0), seq + 1)
+            more, _ = _padded(40, (0, 0, 0, 0), seq + 1, device)
             model(input_ids=more, attention_mask=torch.cat([attn, torch.ones_like(more)], 1), past_key_values=cache)
             lengths |= {seq, seq + 40}
         for seq, pads in ((230, (0, 5, 60, 9)), (301, (0, 0, 0, 0))):  # scoring with the old policy / reference
-            model(*_padded(seq, pads, seq))
+            model(*_padded(seq, pads, seq, device))
             lengths.add(seq)
     for seq, pads in ((230, (0, 33)), (260, (0, 0)), (301, (17, 2)), (170, (0,)), (199, (0,))):  # training steps
-        ids, attn = _padded(seq, pads, seq)
+        ids, attn = _padded(seq, pads, seq, device)
         model(input_ids=ids, attention_mask=attn, labels=ids).loss.backward()
         lengths.add(seq)
     for docs in ((90, 110), (130, 70, 60)):  # padding-free packed rows (position_ids restart per document)
         position_ids = torch.cat([torch.arange(n) for n in docs])[None]
         ids = torch.randint(0, 128, position_ids.shape, generator=torch.Generator().manual_seed(len(docs)))
+        ids, position_ids = ids.to(device), position_ids.to(device)
         model(input_ids=ids, position_ids=position_ids, labels=ids).loss.backward()
         lengths.add(sum(docs))
     return lengths

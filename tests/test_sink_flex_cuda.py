@@ -65,34 +65,87 @@ def test_compiled_flex_bf16_no_worse_than_eager_bf16():
     assert err_o <= 1.0 * err_e, (err_o, err_e)
 
 
-def test_block_mask_broadcast_and_cached_across_layers_and_steps(monkeypatch):
+def test_tables_broadcast_and_cached_across_layers_steps_and_padded_batches(monkeypatch):
     flex_cuda._CACHE.clear()
     builds = []
-    real = flex_cuda.build_block_mask
-    monkeypatch.setattr(flex_cuda, "build_block_mask", lambda *a, **k: builds.append(1) or real(*a, **k))
+    real = flex_cuda._build_tables
+    monkeypatch.setattr(flex_cuda, "_build_tables", lambda *a: builds.append(1) or real(*a))
     eager, ours = _pair("gpt_oss")
     ours.to(CUDA)
     ids = torch.randint(0, 128, (2, 300), device=CUDA)
     for _ in range(2):  # two training steps, two layer types, no padding
         ours(input_ids=ids, labels=ids).loss.backward()
     assert len(builds) == 2
-    assert all(bm.kv_num_blocks.shape[:2] == (1, 1) for bm in flex_cuda._CACHE.values())  # B = H = None
     attn = torch.ones_like(ids)
-    attn[1, :140] = 0
-    ours(input_ids=ids, attention_mask=attn, labels=ids).loss.backward()
-    assert len(builds) == 4  # padded: once per layer type in this forward, per batch row
-    assert len(flex_cuda._CACHE) == 2
+    for left in (140, 7):  # two padded batches of one length: tables built for the first only
+        attn[1] = 1
+        attn[1, :left] = 0
+        ours(input_ids=ids, attention_mask=attn, labels=ids).loss.backward()
+    assert len(builds) == 4 and all(t[0].shape[:2] == (1, 1) for t in flex_cuda._CACHE.values())
 
 
 def test_gqa_reaches_flex_without_repeated_kv(monkeypatch):
     seen = []
-    compiled = sink_flex._compiled_flex_sink()
-    monkeypatch.setattr(sink_flex, "_compiled_flex_sink", lambda: lambda *a: seen.append(a[1].shape) or compiled(*a))
+    real = flex_cuda.run_compiled
+    monkeypatch.setattr(flex_cuda, "run_compiled", lambda q, k, *a: seen.append(k.shape) or real(q, k, *a))
     _, ours = _pair("gpt_oss")
     ours.to(CUDA)
     ids = torch.randint(0, 128, (1, 200), device=CUDA)
     ours(input_ids=ids, labels=ids).loss.backward()
     assert seen and all(shape[1] == ours.config.num_key_value_heads for shape in seen)
+
+
+def test_rl_sequence_never_runs_flex_uncompiled_and_graphs_stay_bounded():
+    """The CPU emulation's call sequence on the GPU with Inductor: no uncompiled-flex warning, bounded graphs."""
+    import warnings
+
+    import torch.nn.attention.flex_attention as torch_flex
+    from test_sink_flex_compile import UNCOMPILED, _rl_sequence
+
+    torch._dynamo.reset()
+    _, model = _pair("gpt_oss")
+    model.to(CUDA)
+    torch_flex._WARNINGS_SHOWN.discard("flex_attention_performance")
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=UNCOMPILED)
+        _rl_sequence(model, CUDA)
+        first = flex_cuda.compiled_graph_count()
+        _rl_sequence(model, CUDA)
+    assert 1 <= first <= flex_cuda.MAX_GRAPHS and flex_cuda.compiled_graph_count() == first, first
+
+
+def test_autocast_fp32_weights_trains_through_flex():
+    """fp32 weights under bf16 autocast (the trainer's CUDA default): q/k fp32 after RoPE, v bf16; must not raise
+    Inductor's "mixed query, key, and value dtype" and must stay close to eager under the same autocast."""
+    eager, ours = _pair("gpt_oss")
+    eager.to(CUDA)
+    ours.to(CUDA)
+    ids, attn, labels = (t.to(CUDA) for t in _batch(seq=300, left_pad=40))
+    with torch.autocast("cuda", dtype=torch.bfloat16):
+        loss_e = eager(input_ids=ids, attention_mask=attn, labels=labels).loss
+        loss_o = ours(input_ids=ids, attention_mask=attn, labels=labels).loss
+    loss_o.backward()
+    assert abs(loss_o.item() - loss_e.item()) < 0.01 * loss_e.item()
+    assert all(torch.isfinite(p.grad).all() for p in ours.parameters() if p.grad is not None)
+
+
+def test_one_rounding_bf16_output_is_the_rounding_floor():
+    """The sink inside flex's fp32 softmax: bf16 output mean error equals the fp64 result rounded to bf16 (within 2%),
+    while rounding the un-sinked output first and rescaling (the old path) is measurably worse."""
+    (q, k, v, sinks), mask, visible = _case((2, 8, 2, 1000, 1000, 128, 0, 37), dtype=torch.bfloat16)
+    module = _Module(8, 2)
+    rows = visible.any(-1, keepdim=True).transpose(1, 2)
+    with torch.no_grad():
+        ours, _ = sink_flex.sink_flex_attention_forward(module, q, k, v, mask, scaling=D**-0.5, s_aux=sinks)
+        plain, _ = sink_flex.sink_flex_attention_forward(module, q, k, v, mask, scaling=D**-0.5, s_aux=None)
+        ref = reference_attention(q, k, v, visible, sinks).transpose(1, 2)
+        kd = k.double().repeat_interleave(4, 1)
+        scores = (q.double() @ kd.transpose(-1, -2) * D**-0.5).masked_fill(~visible, float("-inf"))
+        factor = torch.sigmoid(torch.logsumexp(scores, -1) - sinks.double()[:, None]).nan_to_num()  # exact, per row
+    twice = (plain.double() * factor.transpose(1, 2)[..., None]).to(torch.bfloat16)
+    err = lambda x: ((x.double() - ref) * rows).abs().mean().item()  # noqa: E731
+    floor = err(ref.to(torch.bfloat16))
+    assert err(ours) <= 1.02 * floor < err(twice), (err(ours), floor, err(twice))
 
 
 @pytest.mark.parametrize("arch", ["sinkmoe", "gpt_oss", "llama"])
