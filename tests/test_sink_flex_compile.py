@@ -96,6 +96,7 @@ def test_rl_call_sequence_compiles_a_bounded_known_set_of_graphs(emulated):
     assert len(lengths) >= 8 and len(keys) >= 20
     # one graph per combination of what dynamo may specialize (grad mode, requires_grad, sizes 1, overlay code),
     # none for lengths, padding, offsets or the layer type
+    print(f"compiled graphs: {counter.frame_count} for {len(keys)} flex calls over lengths {sorted(lengths)}")
     assert counter.frame_count == len(set(keys)), (counter.frame_count, sorted(set(keys), key=str))
     assert counter.frame_count <= 6
     assert flex_cuda.compiled_graph_count() == counter.frame_count
