@@ -55,6 +55,37 @@ def default_tiny_checkpoint() -> Path:
     return path
 
 
+WARM_START_CONFIG = Path(__file__).parent / "configs" / "sft_tiny_cpu.yaml"
+
+
+def default_warm_start_checkpoint(config: Path = WARM_START_CONFIG) -> Path:
+    """The tiny SinkMoe after `sft_warmstart.py --config config`, in the cache folder, built the first time.
+
+    The folder is named after the config's hash, so editing the config builds a new warm start; the build runs in a
+    temporary folder that is renamed into place when complete, so an interrupted build leaves nothing usable behind.
+    """
+    import hashlib
+
+    import sft_warmstart
+
+    text = Path(config).read_text(encoding="utf-8")
+    root = cache_dir()
+    path = root / f"warm-sinkmoe-{hashlib.sha256(text.encode()).hexdigest()[:12]}"
+    if not (path / COMPLETE_MARKER).exists():
+        print(f"building the warm-start checkpoint (first use, a few minutes): {config.name} -> {path}", flush=True)
+        root.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(dir=root, prefix=".warm-"))
+        try:
+            sft_warmstart.main(["--config", str(config), "--output_dir", str(tmp), "--overwrite_output_dir", "true",
+                                "--disable_tqdm", "true"])
+            (tmp / COMPLETE_MARKER).touch()
+            shutil.rmtree(path, ignore_errors=True)
+            os.replace(tmp, path)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return path
+
+
 def check_attn_implementation(name: str | None) -> str:
     from transformers import AttentionInterface
 
@@ -78,6 +109,58 @@ def load_model(name_or_path: str | None, attn_implementation: str, dtype: str | 
         first_line = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise RecipeError(f"cannot load model {path!r}: {first_line}") from e
     return model, tokenizer, path
+
+
+def resolve_task_ids(domain: str, split: str, task_ids: list[str] | None) -> list[str]:
+    """`task_ids` checked against the domain (all named, unknown ones listed), or the whole split."""
+    from envs.tasks import domain_data, split_ids
+
+    try:
+        known = domain_data(domain).tasks
+        if not task_ids:
+            return list(split_ids(domain, split))
+    except (ValueError, KeyError) as e:
+        raise RecipeError(f"cannot load tasks: {e}") from e
+    unknown = [t for t in task_ids if str(t) not in known]
+    if unknown:
+        raise RecipeError(f"unknown {domain} task ids: {', '.join(map(str, unknown))}")
+    return [str(t) for t in task_ids]
+
+
+def task_dataset(domain: str, task_ids: list[str]):
+    """Rows like `envs.load_tasks` gives, for the named tasks."""
+    from datasets import Dataset
+
+    return Dataset.from_dict({"task_id": list(task_ids), "domain": [domain] * len(task_ids),
+                              "split": ["named"] * len(task_ids)})
+
+
+def cuda_in_use(args) -> bool:
+    import torch
+
+    return torch.cuda.is_available() and not getattr(args, "use_cpu", False)
+
+
+def load_tokenizer(name_or_path: str):
+    """`(tokenizer, end-of-turn ids)` without the weights; the ids are TRL's `eos_token_ids` for this checkpoint."""
+    from transformers import AutoTokenizer, GenerationConfig
+
+    from modeling_sinkmoe.loading import TOKENIZER_FILES
+
+    path = Path(name_or_path)
+    if path.is_dir() and not any((path / f).exists() for f in TOKENIZER_FILES):
+        raise RecipeError(f"cannot load model {name_or_path!r}: it holds no tokenizer")
+    try:
+        tokenizer = AutoTokenizer.from_pretrained(name_or_path)
+    except (OSError, ValueError, KeyError) as e:
+        first_line = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise RecipeError(f"cannot load model {name_or_path!r}: {first_line}") from e
+    try:
+        eos = GenerationConfig.from_pretrained(name_or_path).eos_token_id
+    except OSError:  # no generation_config.json: the tokenizer's eos alone, as TRL would use
+        eos = None
+    eos = [] if eos is None else [eos] if isinstance(eos, int) else list(eos)
+    return tokenizer, eos if tokenizer.eos_token_id in eos else [tokenizer.eos_token_id, *eos]
 
 
 def check_output_dir(output_dir: str, resume: str | bool | None, overwrite: bool) -> None:

@@ -11,6 +11,7 @@ template, set by `add_response_schema` for the known families. Nothing here gene
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 from trl.chat_template_utils import (
@@ -79,6 +80,22 @@ class ChatRenderer:
             raise RenderError("the chat template is not prefix-preserving for this observation")
         return full[close], full[close + 1 :]
 
+    def assistant_ids(self, message: dict, tools: list[dict] | None) -> list[int]:
+        """The ids the policy would sample for assistant `message`: its rendering after the generation prompt,
+        through its end-of-turn token (what an expert turn adds to an episode in place of sampled ids)."""
+        message = {**message, "tool_calls": [_dict_arguments(c) for c in message.get("tool_calls") or []] or None}
+        if message["tool_calls"] is None:
+            message.pop("tool_calls")
+        prompt = self._ids([_STUB_USER], tools, add_generation_prompt=True)
+        full = self._ids([_STUB_USER, message], tools, add_generation_prompt=False)
+        if full[: len(prompt)] != prompt:
+            raise RenderError("the chat template renders an assistant turn that does not extend its generation prompt")
+        reply = full[len(prompt) :]
+        end = next((i for i, t in enumerate(reply) if t in self.end_of_turn_ids), None)
+        if end is None:
+            raise RenderError("the chat template closes an assistant turn with none of the end-of-turn tokens")
+        return reply[: end + 1]
+
     def parse(self, ids: list[int], prefix: list[int], tools: list[dict] | None) -> dict[str, Any]:
         """Sampled `ids` (after `prefix`) as an assistant message; unparsable tool calls come back as plain text."""
         message = parse_response(self.tokenizer, ids, prefix=prefix, tools=tools or None)
@@ -86,3 +103,11 @@ class ChatRenderer:
         if not message.get("tool_calls"):
             message.pop("tool_calls", None)
         return message
+
+
+def _dict_arguments(call: dict) -> dict:
+    """A tool call whose JSON-string arguments are decoded: templates render `arguments | tojson`."""
+    function = dict(call.get("function", call))
+    if isinstance(function.get("arguments"), str):
+        function["arguments"] = json.loads(function["arguments"])
+    return {**call, "function": function} if "function" in call else function

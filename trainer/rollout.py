@@ -70,6 +70,7 @@ class RolloutWorker:
         self.env_factory, self.renderer, self.generate, self.args = env_factory, renderer, generate, args
         self.accelerator = accelerator
         self.pool: list[Any] = [first_env] if first_env is not None else []
+        self.live: list[Episode] = []  # the episodes of the generate call in flight (an expert policy reads them)
         self.generate_calls = 0  # per process; equal on every process by construction (tests check it)
         self.padded_prompts = 0
         self._seed = args.seed * 1_000_003 + (accelerator.process_index if accelerator else 0) * 7919
@@ -127,6 +128,7 @@ class RolloutWorker:
         prompts = [e.token_ids for e in live] + [filler] * (n - len(live))
         self.generate_calls += 1
         self.padded_prompts += n - len(live)
+        self.live = live
         ids, logprobs = self.generate(prompts)
         return [self._take_reply(e, list(ids[i]), None if logprobs is None else list(logprobs[i]))
                 for i, e in enumerate(live)]
