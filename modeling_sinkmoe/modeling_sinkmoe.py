@@ -369,6 +369,8 @@ class SinkMoeForCausalLM(SinkMoePreTrainedModel, GenerationMixin):
         aux_loss = None
         if out.router_logits is not None:
             mask = attention_mask if isinstance(attention_mask, torch.Tensor) and attention_mask.dim() == 2 else None
+            if mask is not None:  # with a cache the 2D mask also covers past keys; the router saw only new tokens
+                mask = mask[:, -out.router_logits[0].shape[0] // mask.shape[0] :]
             aux_loss = load_balancing_loss_func(
                 out.router_logits, self.config.num_local_experts, self.config.num_experts_per_tok, mask
             )

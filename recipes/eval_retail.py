@@ -4,8 +4,8 @@
 
 Episodes run through the trainer's own evaluation loop (`MultiTurnGRPOTrainer.evaluate`, no update), so pass^1 is
 the same number the trainer logs as `eval_traces/val_reward_mean@1`. pass^k per task is tau2's unbiased estimator
-(`tau2.metrics.agent_metrics.pass_hat_k`) over `num_trials` trials. Writes `results.json` and `tasks.csv` to
-`output_dir` and prints a per-task table.
+(`tau2.metrics.agent_metrics.pass_hat_k`) over `num_trials` trials. Writes `results.json`, `tasks.csv` and
+`episodes.jsonl` (every episode, whole) to `output_dir` and prints a per-task table.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ class EvalArguments:
     domain: str = field(default="retail", metadata={"help": "tau2 domain."})
     split: str = field(default="test", metadata={"help": "Task split to evaluate on."})
     num_tasks: int | None = field(default=None, metadata={"help": "Evaluate the first N tasks of the split."})
+    task_ids: list[str] | None = field(default=None, metadata={"help": "Evaluate these tasks (overrides split)."})
     num_trials: int = field(default=1, metadata={"help": "Trials per task (k of pass^k)."})
     env_id: str = field(default="SinkFlex/Tau2Retail-v0", metadata={"help": "Gymnasium id of the environment."})
     env_kwargs: str = field(default='{"user": "scripted"}', metadata={"help": "JSON kwargs for gymnasium.make."})
@@ -71,6 +72,8 @@ def evaluate(a: EvalArguments) -> dict:
         tasks = envs.load_tasks(a.domain, a.split)
     except (ValueError, KeyError) as e:
         raise ru.RecipeError(f"cannot load tasks: {e}") from e
+    if a.task_ids:
+        tasks = ru.task_dataset(a.domain, ru.resolve_task_ids(a.domain, a.split, a.task_ids))
     tasks = tasks.select(range(min(a.num_tasks or len(tasks), len(tasks))))
     with tempfile.TemporaryDirectory() as workdir:
         args = trainer_config(a, workdir)
@@ -81,7 +84,9 @@ def evaluate(a: EvalArguments) -> dict:
                                        eval_dataset=tasks, processing_class=tokenizer)
         logged = trainer.evaluate()
         episodes = [json.loads(line) for line in (Path(workdir) / "episodes.jsonl").read_text().splitlines()]
-    return results(a, path, attn, episodes, logged)
+    res = results(a, path, attn, episodes, logged)
+    res["episodes"] = episodes
+    return res
 
 
 def results(a: EvalArguments, path: str, attn: str, episodes: list[dict], logged: dict) -> dict:
@@ -110,7 +115,8 @@ def results(a: EvalArguments, path: str, attn: str, episodes: list[dict], logged
 
 def write_outputs(res: dict, output_dir: str) -> None:
     out = Path(output_dir)
-    ru.write_atomic(out / "results.json", json.dumps(res, indent=2))
+    ru.write_jsonl_atomic(out / "episodes.jsonl", res.get("episodes", []))
+    ru.write_atomic(out / "results.json", json.dumps({k: v for k, v in res.items() if k != "episodes"}, indent=2))
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=list(res["per_task"][0]))
     writer.writeheader()

@@ -33,8 +33,12 @@ class RetailArguments:
     domain: str = field(default="retail", metadata={"help": "tau2 domain whose tasks are trained on."})
     train_split: str = field(default="train", metadata={"help": "Task split trained on (tau2's split_tasks.json)."})
     eval_split: str = field(default="test", metadata={"help": "Held-out split for the validation reward mean@1."})
+    task_ids: list[str] | None = field(
+        default=None, metadata={"help": "Train on these task ids only (any split of the domain); default: train_split."})
     num_train_tasks: int | None = field(default=None, metadata={"help": "Use only the first N training tasks."})
     num_eval_tasks: int | None = field(default=None, metadata={"help": "Validate on the first N held-out tasks."})
+    eval_task_ids: list[str] | None = field(
+        default=None, metadata={"help": "Evaluate on these task ids instead of eval_split (e.g. the training tasks)."})
     overwrite_output_dir: bool = field(default=False, metadata={"help": "Delete a previous run in output_dir first."})
 
 
@@ -62,8 +66,16 @@ def task_datasets(script: RetailArguments):
         return dataset if n is None else dataset.select(range(min(n, len(dataset))))
 
     try:
-        train = take(load_tasks(script.domain, script.train_split), script.num_train_tasks)
-        evaluation = take(load_tasks(script.domain, script.eval_split), script.num_eval_tasks)
+        train = load_tasks(script.domain, script.train_split)
+        if script.task_ids:
+            train = ru.task_dataset(script.domain, ru.resolve_task_ids(script.domain, script.train_split,
+                                                                       script.task_ids))
+        train = take(train, script.num_train_tasks)
+        evaluation = load_tasks(script.domain, script.eval_split)
+        if script.eval_task_ids:
+            evaluation = ru.task_dataset(script.domain, ru.resolve_task_ids(script.domain, script.eval_split,
+                                                                            script.eval_task_ids))
+        evaluation = take(evaluation, script.num_eval_tasks)
     except (ValueError, KeyError) as e:
         raise ru.RecipeError(f"cannot load tasks: {e}") from e
     return train, (evaluation if len(evaluation) else None)
@@ -137,7 +149,8 @@ def main(argv: list[str] | None = None, callbacks: tuple = ()) -> dict:
     train, evaluation = task_datasets(script)
     env_factory = partial(gymnasium.make, args.env_id, **args.env_kwargs)
     ru.probe_environment(env_factory, train[0])
-    model, tokenizer, model_path = ru.load_model(model_args.model_name_or_path, attn, model_args.dtype)
+    model_path = model_args.model_name_or_path or ru.default_warm_start_checkpoint()
+    model, tokenizer, model_path = ru.load_model(model_path, attn, model_args.dtype)
 
     callback = make_callback(args.output_dir)
     trainer = MultiTurnGRPOTrainer(model, args=args, env_factory=env_factory, train_dataset=train,
@@ -177,6 +190,7 @@ def summarize(trainer, model_path: str, attn: str, seconds: float, interrupted: 
         "train_reward": series("episode/reward_mean"),
         "trajectory_reward_proxy": series("traces/trajectory_reward_proxy"),
         "val_reward_mean@1": series("eval_traces/val_reward_mean@1"),
+        "eval_success_rate": series("eval_episode/success_rate"),
         "output_dir": trainer.args.output_dir,
     }
 
@@ -186,14 +200,22 @@ def print_summary(summary: dict) -> None:
         values = summary[key]
         return f"{values[-1][1]:.3f} (step {values[-1][0]})" if values else "n/a"
 
+    def before_after(key):
+        values = summary[key]
+        if len(values) < 2:
+            return last(key)
+        (s0, v0), (s1, v1) = values[0], values[-1]
+        return f"{v0:.3f} (step {s0}) -> {v1:.3f} (step {s1}), {v1 - v0:+.3f}"
+
     rows = [
         ("model", summary["model"]),
         ("attn_implementation", summary["attn_implementation"]),
         ("steps", summary["steps"]),
         ("train time", f"{summary['train_seconds']} s"),
-        ("train reward, last batch", last("train_reward")),
+        ("eval reward mean, first -> last", before_after("val_reward_mean@1")),
+        ("eval success rate, first -> last", before_after("eval_success_rate")),
+        ("train reward, first -> last batch", before_after("train_reward")),
         ("trajectory reward proxy", last("trajectory_reward_proxy")),
-        ("validation reward mean@1", last("val_reward_mean@1")),
         ("output_dir", summary["output_dir"]),
     ]
     width = max(len(k) for k, _ in rows)

@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import gymnasium
@@ -19,10 +20,20 @@ import eval_retail  # noqa: E402
 import grpo_retail  # noqa: E402
 import recipe_utils as ru  # noqa: E402
 
-CONFIGS = sorted((ROOT / "recipes" / "configs").glob("*.yaml"))
+CONFIGS = sorted(p for p in (ROOT / "recipes" / "configs").glob("*.yaml") if not p.stem.startswith("sft_"))  # GRPO
 ACCELERATE = sorted((ROOT / "recipes" / "accelerate").glob("*.yaml"))
+
+def _fast_config() -> str:
+    """The default config without its retail task lists (the fast runs use the mock domain's tasks)."""
+    lines = (ROOT / "recipes/configs/tiny_cpu.yaml").read_text().splitlines()
+    kept = [line for line in lines if not line.startswith(("task_ids:", "eval_task_ids:", "eval_on_start:"))]
+    path = Path(tempfile.mkdtemp(prefix="fast-config-")) / "fast.yaml"
+    path.write_text("\n".join(kept) + "\n")
+    return str(path)
+
+
 # One cheap training step on tau2's mock domain (1.3K-token prompts instead of retail's 7K).
-FAST = ["--domain", "mock", "--train_split", "base", "--eval_split", "base", "--num_eval_tasks", "1",
+FAST = ["--config", _fast_config(), "--num_generations_eval", "1", "--domain", "mock", "--train_split", "base", "--eval_split", "base", "--num_eval_tasks", "1",
         "--env_id", "SinkFlex/Tau2Mock-v0", "--num_generations", "2", "--per_device_train_batch_size", "2",
         "--per_device_eval_batch_size", "1", "--max_new_tokens_per_turn", "8", "--max_turns", "2",
         "--max_steps", "1", "--eval_steps", "1", "--save_steps", "1", "--disable_tqdm", "true"]
@@ -91,6 +102,8 @@ def test_accelerate_configs_load(path):
         (["--env_kwargs", '{"user": "openai", "model": "m", "api_base": "http://127.0.0.1:9/v1"}'],
          "environment failed to start"),
         (["--domain", "no_such_domain"], "cannot load tasks"),
+        (["--task_ids", "no_such_task"], "unknown mock task ids: no_such_task"),
+        (["--eval_task_ids", "no_such_task"], "unknown mock task ids: no_such_task"),
     ],
 )
 def test_bad_input_is_one_error_line_before_training(extra, message, tmp_path, capsys):
@@ -167,10 +180,34 @@ def test_swapped_checkpoint_with_lora_trains(arch, tiny_checkpoint, tmp_path):
     assert (out / "adapter_config.json").exists()
 
 
+def test_default_config_budgets_fit_the_expert_episodes_of_its_tasks(tiny_checkpoint):
+    """The default job's turn and token budgets leave room for a perfect agent on every task it trains on."""
+    from functools import partial
+
+    from envs import OracleAgent
+    from envs.tasks import get_task, split_ids
+    from trainer.expert import record_expert_episodes
+    from trainer.rendering import ChatRenderer
+
+    script, args, _ = grpo_retail.parse_args(["--output_dir", "unused"])
+    assert script.task_ids and set(script.eval_task_ids) == set(script.task_ids)
+    assert set(script.task_ids) <= set(split_ids("retail", "train"))  # never trains on held-out tasks
+    tokenizer, eos = ru.load_tokenizer(str(tiny_checkpoint()))
+    solved, unsolved = record_expert_episodes(
+        partial(gymnasium.make, args.env_id, **args.env_kwargs), ChatRenderer(tokenizer, eos),
+        [{"task_id": t} for t in script.task_ids], lambda row: OracleAgent(get_task("retail", row["task_id"])), args)
+    assert not unsolved and len(solved) == len(script.task_ids)
+    assert max(len(e) for e in solved) < args.max_episode_tokens
+    # At least half the tasks need two or more tool calls including a write (tool use, not talk alone).
+    writes = [sum(1 for m in e.messages for c in m.get("tool_calls") or [] if c["function"]["name"].startswith(
+        ("cancel", "modify", "exchange", "return"))) for e in solved]
+    assert sum(w >= 2 for w in writes) * 2 >= len(writes) and all(w >= 1 for w in writes)
+
+
 @pytest.mark.slow
 def test_default_retail_recipe_runs(tmp_path):
-    summary = run(["--output_dir", str(tmp_path / "run")])
-    assert summary["steps"] == 8 and len(summary["val_reward_mean@1"]) == 2
+    summary = run(["--output_dir", str(tmp_path / "run"), "--max_steps", "2", "--eval_steps", "2"])
+    assert summary["steps"] == 2 and len(summary["val_reward_mean@1"]) == 2  # before the first step and after the last
 
 
 def test_pass_hat_k_matches_a_hand_computation():

@@ -97,3 +97,28 @@ class EpisodeMetrics:
             with path.open("a", encoding="utf-8") as f:
                 for r in records:
                     f.write(json.dumps(r, default=str, ensure_ascii=False) + "\n")
+
+
+def step_line(logs: dict[str, Any], max_steps: int | None = None) -> str | None:
+    """One readable console line for a log of the trainer (None for logs that carry no episode numbers).
+
+    E.g. `step 3/8 | reward 0.250 | success 0.25 | turns 4.1 | tokens 8.2K | rollout 30.1 s | update 5.2 s`.
+    """
+    prefix = "eval_" if "eval_episode/reward_mean" in logs else ""
+    if prefix + "episode/reward_mean" not in logs:
+        return None
+
+    def get(name):
+        return logs.get(prefix + name)
+
+    step = logs.get("step")
+    head = ("eval" if prefix else "step") + ("" if step is None else f" {step}" + (f"/{max_steps}" if max_steps else ""))
+    tokens = (get("tokens/agent_mean") or 0.0) + (get("tokens/context_mean") or 0.0)
+    parts = [head, f"reward {get('episode/reward_mean'):.3f}", f"success {get('episode/success_rate'):.2f}",
+             f"turns {get('episode/turns_mean'):.1f}", f"tokens {tokens / 1000:.1f}K"]
+    for name, label in (("time/rollout_s", "rollout"), ("time/update_s", "update")):
+        if get(name) is not None:
+            parts.append(f"{label} {get(name):.1f} s")
+    if not prefix and logs.get("loss") is not None:
+        parts.append(f"loss {logs['loss']:.4f}")
+    return " | ".join(parts)

@@ -19,12 +19,13 @@ from typing import Any
 
 import gymnasium
 from datasets import Dataset, IterableDataset
+from transformers import PrinterCallback, ProgressCallback
 from trl import GRPOTrainer
 
 from trainer import adapter
 from trainer.config import MultiTurnGRPOConfig
 from trainer.episode import Episode
-from trainer.metrics import EpisodeMetrics
+from trainer.metrics import EpisodeMetrics, step_line
 from trainer.rendering import ChatRenderer
 from trainer.rollout import RolloutWorker
 
@@ -47,6 +48,25 @@ def _check_dataset(name: str, dataset) -> None:
         raise TypeError(f"{name} must be a datasets.Dataset or IterableDataset, got {type(dataset).__name__}")
     if isinstance(dataset, Dataset) and len(dataset) == 0:
         raise ValueError(f"{name} is empty: it needs at least one row (each row is passed to env.reset as options)")
+
+
+class _StepLines(ProgressCallback):
+    """The progress bar, with one readable line per logged step instead of the whole metrics dict (the dict still
+    goes to `report_to` and the log history)."""
+
+    def on_log(self, args, state, control, logs=None, **kwargs):
+        line = step_line({**(logs or {}), "step": state.global_step}, state.max_steps)
+        if state.is_world_process_zero and line is not None:
+            (self.training_bar.write if self.training_bar is not None else print)(line)
+
+
+class _StepPrinter(PrinterCallback):
+    """`disable_tqdm=True`: the same lines, printed."""
+
+    def on_log(self, args, state, control, logs=None, **kwargs):
+        line = step_line({**(logs or {}), "step": state.global_step}, state.max_steps)
+        if state.is_world_process_zero and line is not None:
+            print(line, flush=True)
 
 
 class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
@@ -93,6 +113,9 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
             super().__init__(model, reward_funcs=[env_reward], args=args, train_dataset=train_dataset,
                              eval_dataset=eval_dataset, processing_class=processing_class, callbacks=callbacks,
                              optimizers=optimizers, peft_config=peft_config, rollout_func=self._rollout)
+        for default, ours in ((ProgressCallback, _StepLines), (PrinterCallback, _StepPrinter)):
+            if self.pop_callback(default) is not None:
+                self.add_callback(ours)
         self.renderer = ChatRenderer(adapter.tokenizer(self), adapter.end_of_turn_ids(self), args.chat_template_kwargs)
         self.rollout_worker = RolloutWorker(self.env_factory, self.renderer, functools.partial(adapter.generate, self),
                                             args, self.accelerator, first_env=first_env)

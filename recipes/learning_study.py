@@ -1,0 +1,221 @@
+"""Does GRPO raise the real tau2 reward? Seeds x {GRPO, the same run with learning_rate 0}, evaluated before and after.
+
+    python recipes/learning_study.py --seeds 0 1 2 --jobs 2 --output_dir outputs/learning-study
+
+Every run is the default main job (`grpo_retail.py --config configs/tiny_cpu.yaml`, warm start included) with one
+seed; the control is the same run with `learning_rate 0` (same rollouts, no weight change). The metric is the mean
+sampled (temperature 1) episode reward on the config's training tasks, `--episodes` episodes (rounded up to whole
+trials per task), with the config's budgets: once for the warm start per seed ("before") and once for each run's
+final model ("after"), each evaluation with its own sampling seed. Held-out: pass^1 on the first
+`--heldout_tasks` tasks of the test split, for the warm start and for each GRPO run. Runs and evaluations are
+separate processes (`--jobs` at a time, the cores split between them). Writes `study.json` and `study.png`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
+
+import recipe_utils as ru  # noqa: E402
+
+HERE = Path(__file__).parent
+
+
+@dataclass
+class StudyArguments:
+    config: str = field(default=str(HERE / "configs" / "tiny_cpu.yaml"), metadata={"help": "GRPO config to study."})
+    model_name_or_path: str | None = field(default=None, metadata={"help": "Start checkpoint; default: warm start."})
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2], metadata={"help": "One GRPO + one control per seed."})
+    max_steps: int | None = field(default=None, metadata={"help": "GRPO steps per run (default: the config's)."})
+    episodes: int = field(default=64, metadata={"help": "Episodes per before/after evaluation (at least)."})
+    heldout_tasks: int = field(default=10, metadata={"help": "Test-split tasks for held-out pass^1 (0: skip)."})
+    jobs: int = field(default=2, metadata={"help": "Processes at a time; each gets cores / jobs threads."})
+    timeout_s: float = field(default=3600.0, metadata={"help": "Time limit of one run or evaluation process."})
+    output_dir: str = field(default="outputs/learning-study", metadata={"help": "Where runs, evals and results go."})
+
+
+def eval_command(study: StudyArguments, cfg, model: str, out: Path, seed: int, tasks: list[str] | None,
+                 trials: int) -> list[str]:
+    script, args = cfg
+    selection = ["--split", "train", "--task_ids", *tasks] if tasks else ["--split", "test", "--num_tasks",
+                                                                          str(study.heldout_tasks)]
+    return [sys.executable, str(HERE / "eval_retail.py"), "--model_name_or_path", model, "--domain", script.domain,
+            *selection, "--num_trials", str(trials), "--env_id", args.env_id, "--env_kwargs", json.dumps(args.env_kwargs),
+            "--max_turns", str(args.max_turns), "--max_new_tokens_per_turn", str(args.max_new_tokens_per_turn),
+            "--max_episode_tokens", str(args.max_episode_tokens), "--temperature", "1.0", "--seed", str(seed),
+            "--tasks_per_batch", str(len(tasks) if tasks else 4), "--use_cpu", "true", "--output_dir", str(out)]
+
+
+def train_command(study: StudyArguments, model: str, out: Path, seed: int, lr: float | None) -> list[str]:
+    cmd = [sys.executable, str(HERE / "grpo_retail.py"), "--config", study.config, "--model_name_or_path", model,
+           "--seed", str(seed), "--output_dir", str(out), "--overwrite_output_dir", "true", "--eval_strategy", "no",
+           "--eval_on_start", "false", "--save_strategy", "no", "--disable_tqdm", "true"]
+    if lr is not None:
+        cmd += ["--learning_rate", str(lr)]
+    if study.max_steps is not None:
+        cmd += ["--max_steps", str(study.max_steps)]
+    return cmd
+
+
+def run_jobs(jobs: list[tuple[str, list[str], Path]], study: StudyArguments) -> None:
+    """Run `(name, command, log)` jobs, `study.jobs` at a time; a job that fails or times out stops the study."""
+    threads = max(1, (os.cpu_count() or 1) // study.jobs)
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+
+    def one(job):
+        name, cmd, log = job
+        log.parent.mkdir(parents=True, exist_ok=True)
+        start = time.perf_counter()
+        with log.open("w") as f:
+            try:
+                rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env, timeout=study.timeout_s).returncode
+            except subprocess.TimeoutExpired:
+                rc = "timeout"
+        print(f"  {name}: {'ok' if rc == 0 else f'FAILED ({rc})'} in {time.perf_counter() - start:.0f} s", flush=True)
+        if rc != 0:
+            raise ru.RecipeError(f"{name} failed ({rc}); see {log}")
+
+    with ThreadPoolExecutor(study.jobs) as pool:
+        for future in [pool.submit(one, job) for job in jobs]:
+            future.result()
+
+
+def main(argv: list[str] | None = None) -> dict:
+    from transformers import HfArgumentParser
+
+    import grpo_retail
+
+    (study,) = HfArgumentParser(StudyArguments).parse_args_into_dataclasses(argv)
+    script, args, model_args = grpo_retail.parse_args(["--config", study.config, "--output_dir", study.output_dir])
+    if not script.task_ids:
+        raise ru.RecipeError(f"{study.config} names no task_ids: the study evaluates on a fixed set of tasks")
+    tasks = ru.resolve_task_ids(script.domain, script.train_split, script.task_ids)
+    trials = math.ceil(study.episodes / len(tasks))
+    model = str(study.model_name_or_path or model_args.model_name_or_path or ru.default_warm_start_checkpoint())
+    out, cfg = Path(study.output_dir), (script, args)
+    print(f"study: {len(study.seeds)} seeds x (GRPO, control lr=0), {len(tasks)} tasks x {trials} trials per "
+          f"evaluation, start {model}", flush=True)
+
+    jobs = []
+    for s in study.seeds:
+        jobs += [(f"before seed {s}", eval_command(study, cfg, model, out / f"before-{s}", 100 + s, tasks, trials),
+                  out / f"before-{s}.log"),
+                 (f"grpo seed {s}", train_command(study, model, out / f"grpo-{s}", s, None), out / f"grpo-{s}.log"),
+                 (f"control seed {s}", train_command(study, model, out / f"control-{s}", s, 0.0),
+                  out / f"control-{s}.log")]
+    if study.heldout_tasks:
+        jobs.append(("held-out before", eval_command(study, cfg, model, out / "heldout-before", 0, None, 1),
+                     out / "heldout-before.log"))
+    run_jobs(jobs, study)
+    jobs = []
+    for s in study.seeds:
+        jobs += [(f"after grpo seed {s}", eval_command(study, cfg, str(out / f"grpo-{s}"), out / f"after-grpo-{s}",
+                                                      200 + s, tasks, trials), out / f"after-grpo-{s}.log"),
+                 (f"after control seed {s}", eval_command(study, cfg, str(out / f"control-{s}"),
+                                                         out / f"after-control-{s}", 300 + s, tasks, trials),
+                  out / f"after-control-{s}.log")]
+        if study.heldout_tasks:
+            jobs.append((f"held-out after seed {s}", eval_command(study, cfg, str(out / f"grpo-{s}"),
+                                                                 out / f"heldout-grpo-{s}", 0, None, 1),
+                         out / f"heldout-grpo-{s}.log"))
+    run_jobs(jobs, study)
+    result = collect(study, out, model, tasks, trials)
+    ru.write_atomic(out / "study.json", json.dumps(result, indent=2))
+    plot(result, out / "study.png")
+    print_result(result)
+    return result
+
+
+def _reward(path: Path) -> float:
+    return json.loads((path / "results.json").read_text())["reward_mean@1"]
+
+
+def _curve(run: Path) -> list[tuple[int, float]]:
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    return [(r["step"], r["episode/reward_mean"]) for r in rows if "episode/reward_mean" in r]
+
+
+def collect(study: StudyArguments, out: Path, model: str, tasks: list[str], trials: int) -> dict:
+    seeds = []
+    for s in study.seeds:
+        before = _reward(out / f"before-{s}")
+        grpo, control = _reward(out / f"after-grpo-{s}"), _reward(out / f"after-control-{s}")
+        seeds.append({"seed": s, "before": before, "after_grpo": grpo, "after_control": control,
+                      "delta_grpo": grpo - before, "delta_control": control - before,
+                      "train_curve_grpo": _curve(out / f"grpo-{s}"), "train_curve_control": _curve(out / f"control-{s}")})
+        if study.heldout_tasks:
+            seeds[-1]["heldout_pass^1_after"] = json.loads((out / f"heldout-grpo-{s}" / "results.json").read_text())["pass^1"]
+
+    def mean(key):
+        return sum(r[key] for r in seeds) / len(seeds)
+
+    result = {"start_model": model, "config": Path(study.config).name, "tasks": tasks, "trials_per_task": trials,
+              "episodes_per_evaluation": trials * len(tasks), "temperature": 1.0, "seeds": seeds,
+              "mean_delta_grpo": mean("delta_grpo"), "mean_delta_control": mean("delta_control"),
+              "mean_before": mean("before"), "mean_after_grpo": mean("after_grpo"),
+              "mean_after_control": mean("after_control")}
+    if study.heldout_tasks:
+        result["heldout_tasks"] = study.heldout_tasks
+        result["heldout_pass^1_before"] = json.loads((out / "heldout-before" / "results.json").read_text())["pass^1"]
+        result["heldout_pass^1_after_mean"] = mean("heldout_pass^1_after")
+    return result
+
+
+def plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 3.8), dpi=100)
+    for r in result["seeds"]:
+        for key, color, label in (("train_curve_grpo", "tab:blue", "GRPO"), ("train_curve_control", "tab:gray",
+                                                                              "control (lr 0)")):
+            if r[key]:
+                left.plot(*zip(*r[key], strict=True), color=color, alpha=0.7, marker="o", ms=2,
+                          label=f"{label}" if r is result["seeds"][0] else None)
+    left.set(xlabel="step", ylabel="training batch reward (T=1)", ylim=(-0.05, 1.05), title="rollout reward per step")
+    left.grid(alpha=0.3)
+    left.legend(fontsize=8)
+    n = len(result["seeds"])
+    for i, r in enumerate(result["seeds"]):
+        right.plot([0, 1], [r["before"], r["after_grpo"]], color="tab:blue", marker="o", alpha=0.8,
+                   label="GRPO" if i == 0 else None)
+        right.plot([0, 1], [r["before"], r["after_control"]], color="tab:gray", marker="s", ls="--", alpha=0.8,
+                   label="control (lr 0)" if i == 0 else None)
+    right.set_xticks([0, 1], ["before (warm start)", "after"])
+    right.set(ylabel=f"mean reward, {result['episodes_per_evaluation']} episodes (T=1)", ylim=(-0.05, 1.05),
+              title=f"training tasks, {n} seeds: GRPO {result['mean_delta_grpo']:+.3f}, "
+                    f"control {result['mean_delta_control']:+.3f}")
+    right.title.set_fontsize(9)
+    right.grid(alpha=0.3)
+    right.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def print_result(result: dict) -> None:
+    print("\n| seed | before | after GRPO | after control | delta GRPO | delta control |\n|---|---|---|---|---|---|")
+    for r in result["seeds"]:
+        print(f"| {r['seed']} | {r['before']:.3f} | {r['after_grpo']:.3f} | {r['after_control']:.3f} | "
+              f"{r['delta_grpo']:+.3f} | {r['delta_control']:+.3f} |")
+    print(f"| mean | {result['mean_before']:.3f} | {result['mean_after_grpo']:.3f} | "
+          f"{result['mean_after_control']:.3f} | {result['mean_delta_grpo']:+.3f} | {result['mean_delta_control']:+.3f} |")
+    if "heldout_pass^1_before" in result:
+        print(f"\nheld-out pass^1 ({result['heldout_tasks']} test tasks): {result['heldout_pass^1_before']:.3f} before, "
+              f"{result['heldout_pass^1_after_mean']:.3f} after GRPO (mean over seeds)")
+
+
+if __name__ == "__main__":
+    ru.run_main(main)
