@@ -138,6 +138,20 @@ def test_router_aux_loss_is_added_when_asked():
     torch.testing.assert_close(with_aux.loss, plain.loss + model.config.router_aux_loss_coef * with_aux.aux_loss)
 
 
+def test_generate_with_router_logits_on_and_left_padding():
+    """SFTTrainer saves `output_router_logits=True`; decoding then sees a 2D mask longer than the new tokens."""
+    model = small_model()
+    x = torch.randint(1, SMALL["vocab_size"], (2, 6))
+    mask = torch.ones_like(x)
+    mask[0, :2] = 0
+    want = model.generate(x, attention_mask=mask, max_new_tokens=5, do_sample=False)
+    model.config.output_router_logits = True
+    torch.testing.assert_close(model.generate(x, attention_mask=mask, max_new_tokens=5, do_sample=False), want)
+    padded = model(x, attention_mask=mask, output_router_logits=True).aux_loss
+    unmasked = model(x, output_router_logits=True).aux_loss
+    assert not torch.allclose(padded, unmasked)  # pad tokens are left out of the load-balancing statistics
+
+
 def test_gradient_checkpointing_gives_the_same_gradients():
     x = torch.randint(0, SMALL["vocab_size"], (2, 9))
     grads = []
