@@ -79,6 +79,28 @@ def test_construction_fails_fast(tiny_checkpoint, tmp_path):
                              processing_class=tok)
 
 
+def test_a_multi_process_launch_seen_as_one_process_is_refused(tiny_checkpoint, tmp_path, monkeypatch):
+    model, tok = load(tiny_checkpoint)
+    # torchrun's WORLD_SIZE, but no --use_cpu on a machine without GPUs: accelerate sets up a single process.
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    with pytest.raises(ValueError, match="--use_cpu true"):
+        MultiTurnGRPOTrainer(model, config(tmp_path, use_cpu=False), env_factory=toy_env, train_dataset=envs.toy_tasks(4),
+                             processing_class=tok)
+
+
+def test_console_shows_one_line_per_step(tiny_checkpoint, tmp_path, capsys):
+    model, tok = load(tiny_checkpoint)
+    trainer = MultiTurnGRPOTrainer(model, config(tmp_path), env_factory=toy_env, train_dataset=envs.toy_tasks(4),
+                                   processing_class=tok)
+    capsys.readouterr()
+    trainer.train()
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.strip()]
+    steps = [line for line in lines if line.startswith("step ")]
+    assert [line.split(" | ")[0] for line in steps] == ["step 1/2", "step 2/2"]
+    assert all(" | reward " in line and " | rollout " in line and " | update " in line for line in steps)
+    assert not any(line.lstrip().startswith("{") for line in lines)  # no metrics dict on screen
+
+
 def test_paper_loss_defaults(tmp_path):
     args = MultiTurnGRPOConfig(output_dir=str(tmp_path), report_to=[], use_cpu=True)
     assert (args.loss_type, args.importance_sampling_level, args.use_bias_correction_kl, args.scale_rewards) == (

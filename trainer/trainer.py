@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import importlib
+import os
 import time
 import warnings
 from collections.abc import Callable
@@ -102,6 +103,9 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
             raise ValueError("Pass env_factory, or set args.env_id to a registered Gymnasium id")
         if train_dataset is None:
             raise ValueError("train_dataset is required: its rows are the tasks passed to env.reset(options=row)")
+        launched = int(os.environ.get("WORLD_SIZE", "1"))
+        if launched > 1 and args.world_size == 1:  # else each process would train alone on its own copy
+            raise ValueError(f"launched as {launched} processes but accelerate sees one: on CPU pass --use_cpu true")
         _check_dataset("train_dataset", train_dataset)
         _check_dataset("eval_dataset", eval_dataset)
         if env_factory is None and args.env_id.startswith("SinkFlex/"):
@@ -113,6 +117,10 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
             super().__init__(model, reward_funcs=[env_reward], args=args, train_dataset=train_dataset,
                              eval_dataset=eval_dataset, processing_class=processing_class, callbacks=callbacks,
                              optimizers=optimizers, peft_config=peft_config, rollout_func=self._rollout)
+        if os.environ.get("ACCELERATE_USE_FSDP", "").lower() in ("1", "true") and not self.is_fsdp_enabled:
+            # accelerate keeps its FSDP plugin only for GPU-type launches; on CPU the processes run plain DDP.
+            warnings.warn("an FSDP launch runs as DDP here (accelerate: MULTI_CPU): parameters are replicated, "
+                          "not sharded", stacklevel=2)
         for default, ours in ((ProgressCallback, _StepLines), (PrinterCallback, _StepPrinter)):
             if self.pop_callback(default) is not None:
                 self.add_callback(ours)
