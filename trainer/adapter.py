@@ -9,12 +9,16 @@ The trainer plugs into GRPOTrainer through its public (experimental) `rollout_fu
 - `GRPOTrainer._generate_single_turn(prompt_ids, images, multimodal_fields, num_generations)`: one batched
   single-turn generate (HF `generate`, continuous batching, or vLLM server/colocate, with weight sync);
 - `GRPOTrainer._tokenizer`, `.eos_token_ids`, `._metrics[mode][name]` (lists averaged at each log);
+- for the KV-cached HF generation (`trainer/cached_generate.py`): `.generation_config`, `.generation_kwargs`,
+  `._dist` (`summon_full_params`, `is_zero3`), `.use_vllm`, `.use_transformers_continuous_batching`, and
+  `trl.models.utils.unwrap_model_for_generation`, entered as `_generate_single_turn` enters them;
 - the batch keys `_compute_loss` reads: `prompt_ids`/`prompt_mask` (left-padded), `completion_ids`/
   `completion_mask` (right-padded), `tool_mask`, `advantages`, `old_per_token_logps`, `ref_per_token_logps`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import warnings
 from typing import Any
 
@@ -45,6 +49,34 @@ def current_rows(trainer) -> list[dict[str, Any]]:
 def generate(trainer, prompts: list[list[int]]) -> tuple[list[list[int]], list[list[float]] | None]:
     """One batched generate of one turn per prompt: `(sampled ids incl. the stop token, sampling logprobs | None)`."""
     return trainer._generate_single_turn(prompts, None, {}, num_generations=1)
+
+
+@contextlib.contextmanager
+def generation_model(trainer):
+    """The model to call `generate` on, entered exactly as TRL's HF path enters it (unwrapped from DDP, ZeRO-3
+    parameters gathered, the trainer's generation kwargs in force, FSDP parameters summoned)."""
+    from trl.models.utils import unwrap_model_for_generation
+
+    with (
+        unwrap_model_for_generation(
+            trainer.model_wrapped, trainer.accelerator, gather_deepspeed3_params=trainer.args.ds3_gather_for_generation,
+            generation_kwargs=trainer.generation_kwargs,
+            gradient_checkpointing_kwargs=trainer.args.gradient_checkpointing_kwargs,
+        ) as model,
+        trainer._dist.summon_full_params(trainer.model_wrapped, recurse=False),
+    ):
+        yield model
+
+
+def generation_config(trainer):
+    """TRL's GenerationConfig for the HF path (sampling settings, max_completion_length, every eos id)."""
+    return trainer.generation_config
+
+
+def hf_generation_is_local(trainer) -> bool:
+    """True when a `generate` call involves this process only: HF path, no parameter sharding, no vLLM."""
+    sharded = trainer.is_fsdp_enabled or trainer._dist.is_zero3
+    return not (trainer.use_vllm or trainer.use_transformers_continuous_batching or sharded)
 
 
 def tokenizer(trainer):

@@ -46,6 +46,23 @@ class MultiTurnGRPOConfig(GRPOConfig):
         default=False,
         metadata={"help": "Give episodes ended by a budget (not by the env or the user) no loss tokens at all."},
     )
+    rollout_kv_cache: bool = field(
+        default=True,
+        metadata={
+            "help": "HF generation without parameter sharding: keep each episode's KV cache across its turns and "
+            "compute a group's shared reset prompt once (trainer/cached_generate.py); vLLM, FSDP and ZeRO-3 "
+            "use TRL's batched generate."
+        },
+    )
+    kv_cache_min_prompt_tokens: int = field(
+        default=1024,
+        metadata={"help": "Turns whose longest prompt is shorter use TRL's batched generate (cheaper for short "
+                  "prompts, where re-reading the history costs less than decoding one prompt at a time)."},
+    )
+    max_cached_tokens: int = field(
+        default=1 << 20,
+        metadata={"help": "Bound on the tokens held in rollout KV caches; past it an episode is prefilled again."},
+    )
     success_threshold: float = field(
         default=1.0,
         metadata={"help": "An episode whose reward is at least this counts as a success (tau2 pass: 1.0)."},

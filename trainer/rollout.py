@@ -76,6 +76,16 @@ class RolloutWorker:
         self._seed = args.seed * 1_000_003 + (accelerator.process_index if accelerator else 0) * 7919
 
     def run(self, rows: list[dict[str, Any]]) -> list[Episode]:
+        reset_caches = getattr(self.generate, "reset", None)  # KV caches are valid for one batch (fixed weights)
+        if reset_caches is not None:
+            reset_caches()
+        try:
+            return self._run(rows)
+        finally:
+            if reset_caches is not None:
+                reset_caches()
+
+    def _run(self, rows: list[dict[str, Any]]) -> list[Episode]:
         episodes = [Episode(row=dict(row)) for row in rows]
         while len(self.pool) < len(rows):
             self.pool.append(self.env_factory())

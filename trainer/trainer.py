@@ -24,6 +24,7 @@ from transformers import PrinterCallback, ProgressCallback
 from trl import GRPOTrainer
 
 from trainer import adapter
+from trainer.cached_generate import CachedGenerate
 from trainer.config import MultiTurnGRPOConfig
 from trainer.episode import Episode
 from trainer.metrics import EpisodeMetrics, step_line
@@ -125,8 +126,13 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
             if self.pop_callback(default) is not None:
                 self.add_callback(ours)
         self.renderer = ChatRenderer(adapter.tokenizer(self), adapter.end_of_turn_ids(self), args.chat_template_kwargs)
-        self.rollout_worker = RolloutWorker(self.env_factory, self.renderer, functools.partial(adapter.generate, self),
-                                            args, self.accelerator, first_env=first_env)
+        generate = functools.partial(adapter.generate, self)
+        if args.rollout_kv_cache and adapter.hf_generation_is_local(self):
+            generate = CachedGenerate(functools.partial(adapter.generation_model, self), adapter.generation_config(self),
+                                      adapter.end_of_turn_ids(self), args.max_cached_tokens, batched=generate,
+                                      min_prompt_tokens=args.kv_cache_min_prompt_tokens)
+        self.rollout_worker = RolloutWorker(self.env_factory, self.renderer, generate, args, self.accelerator,
+                                            first_env=first_env)
         self.episode_metrics = EpisodeMetrics(self.accelerator, args.success_threshold, args.reward_window)
         self.episodes_path = Path(args.output_dir) / EPISODES_FILE
         self.last_episodes: list[Episode] = []

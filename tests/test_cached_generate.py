@@ -1,0 +1,102 @@
+"""KV-cache reuse across turns: the same tokens as generating from scratch, the history read once, caches freed.
+
+The reference is transformers' own `generate` on the whole prompt with no cache passed in, one prompt at a time.
+Logits are sharpened (LM head x 20) so greedy decoding of a random tiny model has no near-ties.
+"""
+
+import contextlib
+
+import pytest
+import torch
+from transformers import AutoModelForCausalLM, AutoTokenizer, GenerationConfig
+
+import envs
+from trainer import MultiTurnGRPOConfig, MultiTurnGRPOTrainer
+from trainer.cached_generate import CachedGenerate
+
+EOS = 2
+
+
+def sharp_model(path, attn):
+    model = AutoModelForCausalLM.from_pretrained(path, attn_implementation=attn).eval()
+    with torch.no_grad():
+        model.lm_head.weight.mul_(20)
+    return model
+
+
+def reference(model, config, prompt):
+    ids = torch.tensor([prompt])
+    out = model.generate(ids, attention_mask=torch.ones_like(ids), generation_config=config)[0, len(prompt):].tolist()
+    return out[: out.index(EOS) + 1] if EOS in out else out
+
+
+@pytest.mark.parametrize("arch,attn", [("sinkmoe", "sink_flex"), ("sinkmoe", "eager"), ("gpt_oss", "sink_flex"),
+                                       ("qwen3", "sdpa"), ("qwen3", "sink_flex")])
+def test_greedy_tokens_equal_generation_from_scratch(arch, attn, tiny_checkpoint):
+    model = sharp_model(tiny_checkpoint(arch), attn)
+    config = GenerationConfig(do_sample=False, max_new_tokens=10, eos_token_id=[EOS], pad_token_id=0)
+    generate = CachedGenerate(lambda: contextlib.nullcontext(model), config, [EOS])
+    torch.manual_seed(0)
+    reset = torch.randint(5, 900, (200,)).tolist()  # longer than the sliding window (64) of the tiny models
+    prompts = [reset, reset, reset[:-3] + [7, 8, 9]]  # a group of two sharing its reset prompt, and a third episode
+    for turn in range(3):
+        got, _ = generate(prompts)
+        assert got == [reference(model, config, p) for p in prompts], (arch, attn, turn)
+        observations = [torch.randint(5, 900, (20 + 5 * i,)).tolist() for i in range(3)]
+        prompts = [p + r + o for p, r, o in zip(prompts, got, observations, strict=True)]
+
+
+def test_history_is_read_once_and_the_shared_prompt_once(tiny_checkpoint):
+    model = sharp_model(tiny_checkpoint(), "sink_flex")
+    config = GenerationConfig(do_sample=False, max_new_tokens=6, min_new_tokens=6, eos_token_id=[EOS],
+                              pad_token_id=0)
+    generate = CachedGenerate(lambda: contextlib.nullcontext(model), config, [EOS])
+    G, reset = 4, torch.randint(5, 900, (400,)).tolist()
+    prompts = [reset] * G
+    for _ in range(4):
+        replies, _ = generate(prompts)
+        prompts = [p + r + [11] * 30 for p, r in zip(prompts, replies, strict=True)]
+    final = sum(len(p) for p in prompts)
+    # Every token is read once, but the reset prompt: its first len - 1 tokens once for the whole group (its last
+    # token is fed by each episode's generate). Never read: each episode's last sampled token and last 30 tokens.
+    assert generate.processed_tokens == final - (G - 1) * (len(reset) - 1) - G * 31
+    assert generate.processed_tokens / G <= 1.2 * final / G  # the issue's target, per episode
+    assert len(generate.entries) == G
+    generate(prompts[:1])  # three episodes ended: their caches are dropped
+    assert len(generate.entries) == 1
+
+
+def test_cache_budget_falls_back_to_prefill_with_the_same_tokens(tiny_checkpoint):
+    model = sharp_model(tiny_checkpoint(), "sink_flex")
+    config = GenerationConfig(do_sample=False, max_new_tokens=6, eos_token_id=[EOS], pad_token_id=0)
+    cached = CachedGenerate(lambda: contextlib.nullcontext(model), config, [EOS], max_cached_tokens=100)
+    prompt = torch.randint(5, 900, (150,)).tolist()
+    first, _ = cached([prompt])
+    assert cached.entries == []  # over the budget: nothing kept
+    second, _ = cached([prompt + first[0] + [9, 9]])
+    assert second == [reference(model, config, prompt + first[0] + [9, 9])]
+
+
+def test_trainer_rollouts_with_and_without_kv_reuse_are_identical(tiny_checkpoint, tmp_path):
+    """The trainer's own path: greedy episodes of the toy env (three turns) token for token, both ways."""
+    path = tiny_checkpoint()
+    tokenizer = AutoTokenizer.from_pretrained(path)
+    episodes = {}
+    for reuse in (True, False):
+        model = sharp_model(path, "sink_flex")
+        args = MultiTurnGRPOConfig(
+            output_dir=str(tmp_path / str(reuse)), per_device_train_batch_size=4, num_generations=2, max_steps=1,
+            max_new_tokens_per_turn=6, max_episode_tokens=1024, turn_truncation="continue", report_to=[],
+            use_cpu=True, save_strategy="no", activation_checkpointing=False, disable_tqdm=True, max_turns=3,
+            rollout_kv_cache=reuse, kv_cache_min_prompt_tokens=0, generation_kwargs={"do_sample": False},
+            shuffle_dataset=False)
+        trainer = MultiTurnGRPOTrainer(model, args, env_factory=envs.ToyToolEnv, train_dataset=envs.toy_tasks(4),
+                                       processing_class=tokenizer)
+        assert isinstance(trainer.rollout_worker.generate, CachedGenerate) == reuse
+        episodes[reuse] = trainer.rollout_worker.run([{"task_id": "toy-0"}, {"task_id": "toy-0"},
+                                                      {"task_id": "toy-1"}, {"task_id": "toy-1"}])
+        if reuse:
+            assert trainer.rollout_worker.generate.entries == []  # freed after the batch
+    assert [e.token_ids for e in episodes[True]] == [e.token_ids for e in episodes[False]]
+    assert [e.env_mask for e in episodes[True]] == [e.env_mask for e in episodes[False]]
+    assert max(e.turns for e in episodes[True]) > 1
