@@ -153,3 +153,15 @@ def test_bad_input_fails_before_training_and_writes_nothing(tiny_checkpoint, tmp
     assert "cannot" in fails_with(
         capsys, "--model_name_or_path", str(counting), "--task_ids", "105", "--output_dir", str(out))
     assert not out.exists()
+
+
+def test_warm_start_build_is_deterministic(tiny_checkpoint, tmp_path):
+    import hashlib
+
+    digests = []
+    for run in ("a", "b"):
+        out = tmp_path / run
+        sft_warmstart.main(["--task_ids", "105", "88", "--max_steps", "2", "--disable_tqdm", "true",
+                            "--model_name_or_path", str(tiny_checkpoint()), "--output_dir", str(out)])
+        digests.append(hashlib.sha256((out / "model.safetensors").read_bytes()).hexdigest())
+    assert digests[0] == digests[1]

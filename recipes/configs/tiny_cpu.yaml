@@ -23,7 +23,7 @@ bf16: false
 gradient_checkpointing: false      # tiny model: recomputing activations costs more time than the memory it saves
 seed: 0
 max_steps: 16
-learning_rate: 1.0e-3
+learning_rate: 3.0e-4
 lr_scheduler_type: constant
 per_device_train_batch_size: 8
 gradient_accumulation_steps: 1

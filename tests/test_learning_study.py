@@ -1,0 +1,58 @@
+"""The learning study's bookkeeping (fast), and the rise itself against its control (slow, ~25 min on 2 cores)."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+
+import learning_study  # noqa: E402
+
+
+def write_run(out: Path, name: str, reward: float, curve=None, pass1=None):
+    run = out / name
+    run.mkdir(parents=True)
+    (run / "results.json").write_text(json.dumps({"reward_mean@1": reward, "pass^1": reward if pass1 is None else pass1}))
+    if curve is not None:
+        (run / "metrics.jsonl").write_text("".join(json.dumps({"step": i + 1, "episode/reward_mean": r}) + "\n"
+                                                   for i, r in enumerate(curve)) + json.dumps({"step": 9}) + "\n")
+
+
+def test_study_collects_deltas_per_seed_and_plots(tmp_path):
+    for seed, (before, grpo, control) in {0: (0.30, 0.55, 0.32), 1: (0.40, 0.50, 0.36)}.items():
+        write_run(tmp_path, f"before-{seed}", before)
+        write_run(tmp_path, f"after-grpo-{seed}", grpo)
+        write_run(tmp_path, f"after-control-{seed}", control)
+        write_run(tmp_path, f"grpo-{seed}", 0.0, curve=[0.1, 0.4])
+        write_run(tmp_path, f"control-{seed}", 0.0, curve=[0.2, 0.2])
+        write_run(tmp_path, f"heldout-grpo-{seed}", 0.0, pass1=0.1 * (seed + 1))
+    write_run(tmp_path, "heldout-before", 0.0, pass1=0.0)
+    study = learning_study.StudyArguments(seeds=[0, 1], heldout_tasks=3, output_dir=str(tmp_path))
+    result = learning_study.collect(study, tmp_path, "warm", ["a", "b"], 5)
+    assert result["mean_delta_grpo"] == pytest.approx(((0.55 - 0.30) + (0.50 - 0.40)) / 2)
+    assert result["mean_delta_control"] == pytest.approx(((0.32 - 0.30) + (0.36 - 0.40)) / 2)
+    assert result["episodes_per_evaluation"] == 10 and result["seeds"][1]["train_curve_grpo"] == [(1, 0.1), (2, 0.4)]
+    assert result["heldout_pass^1_before"] == 0.0 and result["heldout_pass^1_after_mean"] == pytest.approx(0.15)
+    learning_study.plot(result, tmp_path / "study.png")
+    assert (tmp_path / "study.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_study_needs_a_fixed_task_set(tmp_path, capsys):
+    config = tmp_path / "no-tasks.yaml"
+    lines = (ROOT / "recipes/configs/tiny_cpu.yaml").read_text().splitlines()
+    config.write_text("\n".join(line for line in lines if not line.startswith("task_ids:")) + "\n")
+    with pytest.raises(SystemExit):
+        learning_study.ru.run_main(lambda: learning_study.main(["--config", str(config), "--output_dir",
+                                                                str(tmp_path / "out")]))
+    assert "names no task_ids" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_grpo_raises_the_sampled_reward_and_the_control_does_not(tmp_path):
+    result = learning_study.main(["--seeds", "0", "--heldout_tasks", "0", "--output_dir", str(tmp_path)])
+    (seed,) = result["seeds"]
+    assert seed["delta_grpo"] >= 0.1, seed
+    assert abs(seed["delta_control"]) <= 0.1, seed
