@@ -18,11 +18,44 @@ Three ideas keep the CUDA path fused, exact and free of recompiles:
   the per-row interval), so it reuses the tables of the next padded batch of the same length instead of rebuilding.
 
 What stays outside the single structure, each a known variant: unrecognized mask functions from transformers
-(packed sequences, custom overlays) and padding with holes are AND-ed in as an ``extra`` mask_mod (one more graph per
-overlay code); user-supplied BlockMasks bring their own tables. Dynamo still specializes sizes 0/1 and Inductor
-adds a guard ``q_len < 128`` (flex-decoding choice), so the graphs per model are at most
-{grad, no grad} x {batch 1, batch > 1} x {q_len < 128, = 128, > 128} x {analytic, overlay} (plus one per pattern of
-``requires_grad`` on q/k/v/sinks, which is fixed for a model); :data:`MAX_GRAPHS` bounds them.
+(packed sequences, custom overlays) and padding with holes are AND-ed in as an ``extra`` mask_mod; user-supplied
+BlockMasks bring their own tables and block sizes (``(q_block, kv_block)``, not necessarily square).
+
+The graphs of the region. It is process-wide, so every model in the process adds to one count; each factor below
+is something dynamo or Inductor specializes on:
+
+* grad mode x ``requires_grad`` of q/k/v/sinks: a trained model gives 2 (training; ``no_grad`` rollout and scoring,
+  where only the sink parameter requires grad), a frozen reference model 1 more (nothing requires grad).
+  Non-reentrant gradient checkpointing recomputes with the training pattern and adds none. Fixed per model, so a
+  factor of 1 each: dtype, device, head counts (``enable_gqa``), ``scale``, the q/k/v stride layout.
+* batch 1 vs batch > 1 (dynamo's 0/1 size specialization): 2.
+* lengths, through block counts: dynamo specializes ``n_q == 1`` (q_len <= 128) and ``n_kv == 1`` (kv_len + sink
+  slot <= 128). Keys include the queries, so ``n_kv == 1`` implies ``n_q == 1``, but with a KV cache ``n_q == 1``
+  comes with either ``n_kv`` (a 40-token turn after a 150-token prompt: n_kv 2 on full layers, n_kv 1 on a sliding
+  cache of window 8, whose layer keeps 7 + 40 keys). Inductor adds the guard ``q_len < 128`` (flex-decoding or the
+  flex kernel), which splits ``n_q == 1``. Classes: {q_len < 128, n_kv 1}, {q_len < 128, n_kv > 1},
+  {q_len = 128, n_kv 1 (only without a sink)}, {q_len = 128, n_kv > 1}, {q_len > 128}: at most 5, 4 with sinks.
+* the overlay: none (analytic; padding as per-row intervals), holes in the padding (code ``real_key``), and for each
+  structure of unrecognized transformers mask function (dynamo guards the nested functions, so packed sequences on
+  sliding and on full layers are two structures) up to four: the function itself, with holes (``both``), with
+  offsets (``shifted``: a cached continuation), with offsets and holes. Without packing 2; packed sequences on both
+  layer types add 2 x 4.
+
+So a typical RL run (one policy plus a frozen reference, sinks, no packing) has at most 3 x 2 x 4 x 2 = 48 graphs;
+with packed batches (padding-free, uncached in practice: overlays analytic, holes, packed x 2 layer types) 96; every
+combination at once would be 3 x 2 x 4 x 10 = 240. :data:`MAX_GRAPHS` = 128 covers the practical maximum with a
+third to spare. The goal is "never dense", not "few graphs": a graph costs one compile (seconds to a minute for
+flex forward + backward) and a guard check per call (microseconds), a dense fallback costs S x S memory; so the limit
+is a backstop against an unbounded pattern (e.g. a per-call closure), well below dynamo's global
+``accumulated_recompile_limit`` (256). Past it the run fails loudly (below), never dense.
+
+Memory outside the kernel: with a sink, K and V get their zero row by ``F.pad`` (:func:`with_sink_slot`, just before
+the region, which also makes the K/V layout one layout for cached and uncached calls), once per layer and call,
+which copies the layer's whole K and V. For training and uncached prefill that is one extra copy of tensors of
+size S. During a cached continuation (a new turn on a KV cache) it copies the *whole cache* of each layer per call:
+memory and time linear in the cached length (transient, freed after the layer), not quadratic, but for a short turn
+on a long cache it dominates the kernel's input traffic. Decoding (at most 16 queries, no grad) takes the blockwise
+path and does not pad.
 
 Never dense: called eagerly (recompile limit hit, ``torch.compiler.set_stance("force_eager")``, dynamo disabled),
 flex would materialize S x S scores. The region raises :class:`FlexNotCompiledError` instead; it is compiled with
@@ -49,7 +82,7 @@ from .masks import MaskMod, SinkFlexMask
 FLEX_BLOCK = 128  # FlexAttention's default sparse block size
 NO_WINDOW = 1 << 30  # "window" of full layers: larger than any position
 UNCONSTRAINED_Q_OFFSET = 1 << 29  # with NO_WINDOW: causal AND window hold everywhere (user BlockMasks)
-MAX_GRAPHS = 32  # recompile limit of the compiled region (the known set above is at most 24 per model)
+MAX_GRAPHS = 128  # recompile limit of the compiled region: the known set above is at most 96 in practice
 COMPILE_BACKEND = "inductor"  # tests count graphs with the same front end and a counting backend
 _CACHE: OrderedDict[tuple, tuple[torch.Tensor, ...]] = OrderedDict()
 _CACHE_SIZE = 64
@@ -66,7 +99,7 @@ class FlexInputs(NamedTuple):
     params: torch.Tensor  # int32 [7]: q_offset, kv_offset, window, prefix, q_len, kv_len, sink index (-1: none)
     rows: torch.Tensor  # int32 [B, 2]: real (unpadded) keys of row b are local indices [start, end)
     extra: MaskMod | None  # AND-ed in, evaluated on clamped indices; None for analytic masks
-    block: int
+    block: tuple[int, int]  # (q_block, kv_block) of the tables
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -169,7 +202,8 @@ def flex_inputs(mask: SinkFlexMask, device, sink: bool, block: int = FLEX_BLOCK)
         values = [mask.q_offset, mask.kv_offset, window, mask.prefix, mask.q_len, mask.kv_len, sink_at]
         params = torch.tensor(values, dtype=torch.int32)
         mask.cache[key] = FlexInputs(
-            block_tables(mask, device, sink, block), params.to(device), rows.to(device).contiguous(), extra, block
+            block_tables(mask, device, sink, block), params.to(device), rows.to(device).contiguous(), extra,
+            (block, block),
         )
     return mask.cache[key]
 
@@ -181,8 +215,28 @@ def _and(first: MaskMod, second: MaskMod) -> MaskMod:
     return both
 
 
+def check_lengths(mask: SinkFlexMask | BlockMask, query: torch.Tensor, key: torch.Tensor) -> None:
+    """The mask must describe exactly these q/k: the sink key goes at local index ``key.shape[2]`` while the mask
+    data says ``kv_len``; were they to differ, the sink would silently take the place of a real key (or the mask
+    would cover keys that are not there)."""
+    q_len, kv_len = query.shape[2], key.shape[2]
+    if isinstance(mask, BlockMask):
+        got = tuple(mask.seq_lengths)
+        if got != (q_len, kv_len):
+            raise ValueError(
+                f"sink_flex: the BlockMask's seq_lengths {got} must equal (q_len, kv_len) = ({q_len}, {kv_len}) of "
+                "query and key (the sink key is placed after the last key)"
+            )
+    elif (mask.q_len, mask.kv_len) != (q_len, kv_len):
+        raise ValueError(
+            f"sink_flex: the mask has q_len {mask.q_len}, kv_len {mask.kv_len} but query has {q_len} and key {kv_len} "
+            "positions (the sink key is placed after the last key, so they must match)"
+        )
+
+
 def inputs_from_block_mask(block_mask: BlockMask, batch_size: int, sink: bool) -> FlexInputs:
-    """A user BlockMask: its tables (plus the sink slot) and its mask_mod as the extra; no causal structure added."""
+    """A user BlockMask: its tables (plus the sink slot), its ``(q_block, kv_block)`` sizes and its mask_mod as the
+    extra; no causal structure added. Lengths: see :func:`check_lengths`."""
     q_len, kv_len = block_mask.seq_lengths
     partial = _ordered_to_dense(block_mask.kv_num_blocks, block_mask.kv_indices, block_mask.kv_indices.shape[-1])
     if block_mask.full_kv_num_blocks is None:
@@ -191,18 +245,20 @@ def inputs_from_block_mask(block_mask: BlockMask, batch_size: int, sink: bool) -
         full_idx = block_mask.full_kv_indices
         full = _ordered_to_dense(block_mask.full_kv_num_blocks, full_idx, full_idx.shape[-1])
     partial, full = partial.bool(), full.bool()
-    block = block_mask.BLOCK_SIZE[1]
+    q_block, kv_block = (int(size) for size in block_mask.BLOCK_SIZE)
     if sink:
-        n_kv = -(-(kv_len + 1) // block)
+        n_kv = -(-(kv_len + 1) // kv_block)
         pad = n_kv - partial.shape[-1]
         partial, full = (torch.nn.functional.pad(t, (0, max(pad, 0))) for t in (partial, full))
-        partial[..., kv_len // block] = True
-        full[..., kv_len // block] = False
+        partial[..., kv_len // kv_block] = True
+        full[..., kv_len // kv_block] = False
     device = block_mask.kv_num_blocks.device
     params = torch.tensor([UNCONSTRAINED_Q_OFFSET, 0, NO_WINDOW, 0, q_len, kv_len, kv_len if sink else -1],
                           dtype=torch.int32, device=device)
     rows = torch.tensor([[0, kv_len]], dtype=torch.int32, device=device).expand(batch_size, 2).contiguous()
-    return FlexInputs(tables_from_dense(partial & ~full, full), params, rows, block_mask.mask_mod, block)
+    return FlexInputs(
+        tables_from_dense(partial & ~full, full), params, rows, block_mask.mask_mod, (q_block, kv_block)
+    )
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -232,17 +288,28 @@ def _sink_score_mod(params: torch.Tensor, sinks: torch.Tensor) -> Callable:
     return sink_score
 
 
-def flex_sink_attention(query, key, value, inputs: FlexInputs, scale: float, sinks: torch.Tensor | None):
-    """``[B, H, Sq, Dv]`` in the q/k/v dtype (one dtype; the caller casts). ``sinks`` [H] or None (no sink slot)."""
+def with_sink_slot(key: torch.Tensor, value: torch.Tensor, sinks: torch.Tensor | None):
+    """K and V as the kernel reads them: with the zero-value sink key at local index kv_len (a copy of each), and
+    contiguous either way, so that cached (concatenated) and uncached (transposed view) K/V are one layout, i.e. one
+    graph, not two."""
+    if sinks is None:
+        return key.contiguous(), value.contiguous()
+    return torch.nn.functional.pad(key, (0, 0, 0, 1)), torch.nn.functional.pad(value, (0, 0, 0, 1))
+
+
+def flex_sink_attention(query, key, value, inputs: FlexInputs, scale: float, sinks: torch.Tensor | None,
+                        slot_added: bool = False):
+    """``[B, H, Sq, Dv]`` in the q/k/v dtype (one dtype; the caller casts). ``sinks`` [H] or None (no sink slot);
+    ``slot_added``: key/value come from :func:`with_sink_slot` already."""
     score_mod = None
     if sinks is not None:  # the zero-value sink key at local index kv_len
-        key = torch.nn.functional.pad(key, (0, 0, 0, 1))
-        value = torch.nn.functional.pad(value, (0, 0, 0, 1))
+        if not slot_added:
+            key, value = with_sink_slot(key, value, sinks)
         score_mod = _sink_score_mod(inputs.params, sinks.float())
     block_mask = BlockMask(
         (query.shape[2], key.shape[2]),
         *inputs.tables,
-        BLOCK_SIZE=(inputs.block, inputs.block),
+        BLOCK_SIZE=inputs.block,
         mask_mod=_mask_mod(inputs.params, inputs.rows, inputs.extra),
     )
     return flex_attention(
@@ -251,14 +318,14 @@ def flex_sink_attention(query, key, value, inputs: FlexInputs, scale: float, sin
     )
 
 
-def _compiled_region(query, key, value, inputs, scale, sinks):
+def _compiled_region(query, key, value, inputs, scale, sinks):  # key/value from with_sink_slot
     if not torch.compiler.is_compiling():  # dynamo ran this frame eagerly: flex would be dense
         raise FlexNotCompiledError(
             "sink_flex: FlexAttention would run uncompiled on CUDA (dense S x S scores); refusing. Causes: "
             "torch.compiler.set_stance('force_eager'), TORCHDYNAMO_DISABLE, or a recompile limit; "
             f"see modeling_sinkmoe.flex_cuda (at most {MAX_GRAPHS} graphs are expected)"
         )
-    return flex_sink_attention(query, key, value, inputs, scale, sinks)
+    return flex_sink_attention(query, key, value, inputs, scale, sinks, slot_added=True)
 
 
 @functools.cache
@@ -271,6 +338,7 @@ def run_compiled(query, key, value, inputs: FlexInputs, scale: float, sinks):
     if torch.compiler.is_compiling():  # inside a user's torch.compile(model): that compile covers flex
         return flex_sink_attention(query, key, value, inputs, scale, sinks)
     region = compiled(COMPILE_BACKEND)
+    key, value = with_sink_slot(key, value, sinks)  # eager: the layout entering the region is always contiguous
     try:
         with (
             torch._dynamo.config.patch(recompile_limit=MAX_GRAPHS),

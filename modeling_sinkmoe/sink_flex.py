@@ -64,6 +64,7 @@ def _compile_flex(device: torch.device) -> bool:
 
 
 def _flex(query, key, value, mask, scale, sinks):
+    flex_cuda.check_lengths(mask, query, key)  # the sink key goes after the last key: the mask must end there
     dtype = common_dtype(query, key, value)
     query, key, value = (t.to(dtype) for t in (query, key, value))
     with_sink = sinks is not None

@@ -3,9 +3,11 @@ the hard failure instead of a dense fallback, cached tables for padded batches, 
 sink-as-key arithmetic (forward and backward) against the fp64 oracle.
 
 Emulation: ``sink_flex._compile_flex`` is made to say "compile" on CPU, the region is compiled with dynamo's
-``CompileCounter`` backend (same front end, guards and recompile decisions as Inductor; the graph runs eagerly) and
+counting backend over ``aot_eager`` (same front end, guards and recompile decisions as Inductor, and AOTAutograd's
+tracing as Inductor uses it, which also matters under activation checkpointing; the graph then runs eagerly) and
 PyTorch's CPU-only refusal of flex backward (``_validate_device``) is lifted, so training steps run through flex too.
-What this cannot see: guards Inductor adds while lowering (e.g. ``q_len < 128``); the ``cuda`` tests count those.
+What this cannot see: guards Inductor adds while lowering (``q_len < 128``); each call records that flag so the
+``cuda`` test can bound Inductor's graph count by the emulated one split by it.
 """
 
 import itertools
@@ -16,7 +18,8 @@ import torch
 import torch.nn.attention.flex_attention as torch_flex
 from sink_reference import reference_attention, reference_visible
 from test_sink_flex_models import _batch, _pair
-from torch._dynamo.testing import CompileCounter
+from torch._dynamo.testing import CompileCounterWithBackend
+from torch.nn.attention.flex_attention import create_block_mask
 from transformers import DynamicCache
 
 from modeling_sinkmoe import flex_cuda, sink_flex
@@ -25,12 +28,13 @@ from modeling_sinkmoe.masks import SinkFlexMask
 UNCOMPILED = "flex_attention called without torch.compile"
 
 
-@pytest.fixture
-def emulated(monkeypatch):
-    """The CUDA kernel selection and compile path on CPU; returns (counter, keys of the compiled calls)."""
+def emulate(monkeypatch, backend="aot_eager"):
+    """The CUDA kernel selection and compile path on CPU; returns (counter, keys of the compiled calls). A key is
+    what dynamo may specialize (grad mode, requires_grad, sizes 1, overlay code) plus, last, Inductor's
+    ``q_len < 128`` (not a dynamo guard: the emulated graphs are the distinct keys without it)."""
     torch._dynamo.reset()
     flex_cuda.compiled.cache_clear()
-    counter, keys = CompileCounter(), []
+    counter, keys = CompileCounterWithBackend(backend), []
     monkeypatch.setattr(flex_cuda, "COMPILE_BACKEND", counter)
     monkeypatch.setattr(sink_flex, "_compile_flex", lambda device: True)
     monkeypatch.setattr(torch_flex, "_validate_device", lambda *a: None)
@@ -41,11 +45,22 @@ def emulated(monkeypatch):
         grads = tuple(t is not None and t.requires_grad for t in (q, k, v, sinks))
         n_q, n_kv = inputs.tables[0].shape[-1], inputs.tables[1].shape[-1]  # dims dynamo specializes at 1
         overlay = None if inputs.extra is None else inputs.extra.__code__
-        keys.append((torch.is_grad_enabled(), grads, q.shape[0] == 1, n_q == 1, n_kv == 1, overlay))
+        keys.append((torch.is_grad_enabled(), grads, q.shape[0] == 1, n_q == 1, n_kv == 1, overlay, q.shape[2] < 128))
         return real(q, k, v, inputs, scale, sinks)
 
     monkeypatch.setattr(flex_cuda, "run_compiled", spy)
-    yield counter, keys
+    return counter, keys
+
+
+@pytest.fixture
+def emulated(monkeypatch):
+    yield emulate(monkeypatch)
+
+
+@pytest.fixture
+def emulated_eager(monkeypatch):
+    """Dynamo's front end only (the graph runs eagerly, flex's own autograd): for arithmetic checks in fp64."""
+    yield emulate(monkeypatch, "eager")
     torch._dynamo.reset()
     flex_cuda.compiled.cache_clear()
 
@@ -83,7 +98,32 @@ def _rl_sequence(model, device="cpu"):
         ids, position_ids = ids.to(device), position_ids.to(device)
         model(input_ids=ids, position_ids=position_ids, labels=ids).loss.backward()
         lengths.add(sum(docs))
+    _checkpointed_step(model, *_padded(210, (0, 19), 210, device))
+    lengths.add(210)
     return lengths
+
+
+def _checkpointed_step(model, ids, attn):
+    """A training step under non-reentrant activation checkpointing (the trainer's default): the layers' forward,
+    flex included, is recomputed in the backward. Its gradients must equal the plain step's."""
+    def grads():
+        model.zero_grad()
+        model(input_ids=ids, attention_mask=attn, labels=ids).loss.backward()
+        return {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+    was_training = model.training
+    model.train()
+    plain = grads()
+    model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+    try:
+        assert model.is_gradient_checkpointing
+        checkpointed = grads()
+    finally:
+        model.gradient_checkpointing_disable()
+        model.train(was_training)
+    assert plain.keys() == checkpointed.keys() and plain
+    for name, grad in plain.items():
+        torch.testing.assert_close(checkpointed[name], grad, atol=1e-5, rtol=1e-4, msg=lambda m, n=name: f"{n}: {m}")
 
 
 def test_rl_call_sequence_compiles_a_bounded_known_set_of_graphs(emulated):
@@ -95,14 +135,15 @@ def test_rl_call_sequence_compiles_a_bounded_known_set_of_graphs(emulated):
         lengths = _rl_sequence(model)
     assert len(lengths) >= 8 and len(keys) >= 20
     # one graph per combination of what dynamo may specialize (grad mode, requires_grad, sizes 1, overlay code),
-    # none for lengths, padding, offsets or the layer type
-    print(f"compiled graphs: {counter.frame_count} for {len(keys)} flex calls over lengths {sorted(lengths)}")
-    assert counter.frame_count == len(set(keys)), (counter.frame_count, sorted(set(keys), key=str))
-    assert counter.frame_count <= 6
-    assert flex_cuda.compiled_graph_count() == counter.frame_count
-    before = counter.frame_count
+    # none for lengths, padding, offsets, the layer type or activation checkpointing
+    graphs, dynamo_keys = flex_cuda.compiled_graph_count(), {key[:-1] for key in keys}
+    print(f"compiled graphs: {graphs} for {len(keys)} flex calls over lengths {sorted(lengths)}; "
+          f"with Inductor's q_len < 128 split at most {len(set(keys))}")
+    assert graphs == len(dynamo_keys), (graphs, sorted(dynamo_keys, key=str))
+    assert graphs <= 6 and len(set(keys)) <= flex_cuda.MAX_GRAPHS // 8
+    before = graphs
     _rl_sequence(model)  # a second epoch: nothing new
-    assert counter.frame_count == before
+    assert flex_cuda.compiled_graph_count() == before
 
 
 def test_emulated_compiled_path_matches_eager_with_gradients(emulated):
@@ -118,7 +159,7 @@ def test_emulated_compiled_path_matches_eager_with_gradients(emulated):
     for name, p in eager.named_parameters():
         if p.grad is not None:
             torch.testing.assert_close(grads[name].grad, p.grad, atol=1e-5, rtol=0, msg=lambda m, n=name: f"{n}: {m}")
-    assert emulated[0].frame_count == 1
+    assert flex_cuda.compiled_graph_count() == 1
 
 
 def _call(q, k, v, mask, sinks):
@@ -169,7 +210,9 @@ def _dense_mod(inputs, b, q_len, kv_len):
 
 
 TILE_CASES = list(itertools.product(
-    [(300, 300, 0), (3, 300, 297), (40, 256, 216), (256, 256, 0), (255, 255, 0)],  # q_len, kv_len, q_offset
+    # q_len, kv_len, q_offset, kv_offset; the last two: sliding KV cache (window - 1 old keys, then the new turn)
+    [(300, 300, 0, 0), (3, 300, 297, 0), (40, 256, 216, 0), (256, 256, 0, 0), (255, 255, 0, 0),
+     (40, 47, 150, 143), (200, 236, 150, 114)],
     [None, 37, 128],  # window
     [0, 130],  # prefix
     [None, (0, 150), (5, 40)],  # padding of row 1 (start, end) or none
@@ -181,17 +224,17 @@ TILE_CASES = list(itertools.product(
 def test_tile_kinds_against_dense_mask_mod_on_every_tile(shape, window, prefix, pad, sink):
     """Unlisted tiles hold no visible pair and "full" tiles (no mask_mod on CUDA) are entirely visible, for every
     row of the batch, with the mask_mod evaluated densely; the mask_mod itself equals the oracle."""
-    q_len, kv_len, q_off = shape
+    q_len, kv_len, q_off, kv_off = shape
     padding = None
     if pad is not None:
         padding = torch.ones(2, kv_len, dtype=torch.bool)
         padding[1, : pad[0]] = False
         padding[1, min(pad[1], kv_len):] = False
-    mask = SinkFlexMask(2, q_len, kv_len, q_off, 0, window, prefix, padding, None)
+    mask = SinkFlexMask(2, q_len, kv_len, q_off, kv_off, window, prefix, padding, None)
     inputs = flex_cuda.flex_inputs(mask, "cpu", sink)
     total = kv_len + int(sink)
     dense = _dense_mod(inputs, 2, q_len, total)
-    want = reference_visible(q_len, kv_len, q_off, 0, window, prefix, padding)[:, 0]
+    want = reference_visible(q_len, kv_len, q_off, kv_off, window, prefix, padding)[:, 0]
     assert torch.equal(dense[..., :kv_len], want.expand(2, -1, -1))
     if sink:
         assert dense[..., kv_len].all()
@@ -227,7 +270,7 @@ def test_qkv_reach_flex_in_one_dtype_under_autocast(monkeypatch):
 
 
 @pytest.mark.parametrize("window,pad", [(None, 0), (37, 23)])
-def test_sink_as_extra_key_is_exact_in_fp64_with_gradients(emulated, window, pad):
+def test_sink_as_extra_key_is_exact_in_fp64_with_gradients(emulated_eager, window, pad):
     """The kernel's arithmetic (zero-value sink key, score_mod, dsink through flex) against the oracle, in fp64."""
     g = torch.Generator().manual_seed(0)
     q, k, v = (torch.randn(2, 4, 300, 16, generator=g, dtype=torch.float64).requires_grad_() for _ in range(3))
@@ -247,3 +290,60 @@ def test_sink_as_extra_key_is_exact_in_fp64_with_gradients(emulated, window, pad
     want = torch.autograd.grad((ref * grad * rows).sum(), [q, k2, v2, sinks])
     for name, a, b in zip("qkvs", got, want, strict=True):
         assert (a - b).abs().max() < 1e-5, (name, (a - b).abs().max().item())
+
+
+def test_mask_lengths_must_match_query_and_key(monkeypatch):
+    """The sink key goes at index key.shape[2]: a mask (or BlockMask) of other lengths is refused, not run."""
+    monkeypatch.setenv("SINK_FLEX_KERNEL", "flex")
+    q, k, v = (torch.randn(1, 4, n, 16) for n in (20, 21, 21))
+    module, sinks = torch.nn.Module(), torch.zeros(4)
+    with torch.no_grad():
+        sink_flex.sink_flex_attention_forward(module, q, k, v, SinkFlexMask(1, 20, 21, 1, 0, None, 0, None, None),
+                                              s_aux=sinks)
+        with pytest.raises(ValueError, match="kv_len 20 but query has 20 and key 21"):
+            sink_flex.sink_flex_attention_forward(module, q, k, v, SinkFlexMask(1, 20, 20, 0, 0, None, 0, None, None),
+                                                  s_aux=sinks)
+        short = create_block_mask(lambda b, h, q_idx, kv_idx: kv_idx <= q_idx, 1, 1, 20, 20, device="cpu")
+        with pytest.raises(ValueError, match=r"seq_lengths \(20, 20\) must equal \(q_len, kv_len\) = \(20, 21\)"):
+            sink_flex.sink_flex_attention_forward(module, q, k, v, short, s_aux=sinks)
+
+
+def test_user_block_mask_with_non_square_blocks(monkeypatch):
+    """BLOCK_SIZE=(128, 64): the q and kv block sizes both reach flex (read as square, queries past 64 of each
+    q block would see the key blocks of the wrong rows)."""
+    monkeypatch.setenv("SINK_FLEX_KERNEL", "flex")
+    g = torch.Generator().manual_seed(3)
+    q, k, v = (torch.randn(2, 4, 300, 16, generator=g, dtype=torch.float64) for _ in range(3))
+    sinks = torch.randn(4, generator=g, dtype=torch.float64)
+    window = lambda b, h, q_idx, kv_idx: (kv_idx <= q_idx) & (kv_idx > q_idx - 50)  # noqa: E731
+    block_mask = create_block_mask(window, 1, 1, 300, 300, device="cpu", BLOCK_SIZE=(128, 64))
+    inputs = flex_cuda.inputs_from_block_mask(block_mask, 2, True)
+    assert inputs.block == (128, 64) and inputs.tables[1].shape[-2:] == (3, 5)  # 300 keys + sink in 64-key blocks
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=UNCOMPILED)
+        out, _ = sink_flex.sink_flex_attention_forward(torch.nn.Module(), q, k, v, block_mask, scaling=0.25,
+                                                       s_aux=sinks)
+    ref = reference_attention(q, k, v, reference_visible(300, 300, window=50), sinks, scale=0.25).transpose(1, 2)
+    torch.testing.assert_close(out, ref, atol=1e-6, rtol=0)  # the sink logit enters flex in fp32
+
+
+@pytest.mark.parametrize("arch", ["gpt_oss", "sinkmoe"])
+def test_cached_continuation_on_flex_matches_eager(arch, monkeypatch):
+    """Prefill of a padded group, then a 40-token turn on the KV cache, on (uncompiled, no_grad) flex: the cached
+    masks (q/kv offsets, sliding cache layers of window - 1 + 40 keys) give eager's logits."""
+    monkeypatch.setenv("SINK_FLEX_KERNEL", "flex")
+    eager, ours = _pair(arch)
+    ids, attn = _padded(150, (0, 7, 30), 5)
+    more, _ = _padded(40, (0, 0, 0), 6)
+    full_attn = torch.cat([attn, torch.ones_like(more)], 1)
+    logits = []
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=UNCOMPILED)
+        for model in (eager, ours):
+            cache = model.model.new_cache() if arch == "sinkmoe" else DynamicCache(config=model.config)
+            first = model(input_ids=ids, attention_mask=attn, past_key_values=cache, use_cache=True).logits
+            second = model(input_ids=more, attention_mask=full_attn, past_key_values=cache).logits
+            logits.append((first[attn.bool()], second))
+    assert cache.get_seq_length() == 190
+    for got, want in zip(logits[1], logits[0], strict=True):
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=0)

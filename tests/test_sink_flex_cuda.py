@@ -96,13 +96,22 @@ def test_gqa_reaches_flex_without_repeated_kv(monkeypatch):
 
 
 def test_rl_sequence_never_runs_flex_uncompiled_and_graphs_stay_bounded():
-    """The CPU emulation's call sequence on the GPU with Inductor: no uncompiled-flex warning, bounded graphs."""
+    """The CPU emulation's call sequence on the GPU with Inductor: no uncompiled-flex warning, and exactly the graphs
+    the emulation predicts: at least its dynamo graphs, at most those split by Inductor's ``q_len < 128`` guard (the
+    only guard Inductor adds while lowering, see modeling_sinkmoe.flex_cuda)."""
     import warnings
 
     import torch.nn.attention.flex_attention as torch_flex
-    from test_sink_flex_compile import UNCOMPILED, _rl_sequence
+    from test_sink_flex_compile import UNCOMPILED, _rl_sequence, emulate
 
+    with pytest.MonkeyPatch.context() as patch:  # the prediction: the same sequence, emulated on CPU
+        _, cpu_model = _pair("gpt_oss")
+        _, keys = emulate(patch)
+        _rl_sequence(cpu_model)
+        emulated = flex_cuda.compiled_graph_count()
+    split = len(set(keys))
     torch._dynamo.reset()
+    flex_cuda.compiled.cache_clear()
     _, model = _pair("gpt_oss")
     model.to(CUDA)
     torch_flex._WARNINGS_SHOWN.discard("flex_attention_performance")
@@ -111,7 +120,8 @@ def test_rl_sequence_never_runs_flex_uncompiled_and_graphs_stay_bounded():
         _rl_sequence(model, CUDA)
         first = flex_cuda.compiled_graph_count()
         _rl_sequence(model, CUDA)
-    assert 1 <= first <= flex_cuda.MAX_GRAPHS and flex_cuda.compiled_graph_count() == first, first
+    assert emulated <= first <= split, (emulated, first, split)
+    assert flex_cuda.compiled_graph_count() == first
 
 
 def test_autocast_fp32_weights_trains_through_flex():
