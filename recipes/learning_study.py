@@ -41,6 +41,8 @@ class StudyArguments:
     jobs: int = field(default=2, metadata={"help": "Processes at a time; each gets cores / jobs threads."})
     timeout_s: float = field(default=3600.0, metadata={"help": "Time limit of one run or evaluation process."})
     output_dir: str = field(default="outputs/learning-study", metadata={"help": "Where runs, evals and results go."})
+    reuse_finished: bool = field(default=False, metadata={
+        "help": "Skip runs and evaluations whose results are already in output_dir (resume an interrupted study)."})
 
 
 def eval_command(study: StudyArguments, cfg, model: str, out: Path, seed: int, tasks: list[str] | None,
@@ -73,6 +75,10 @@ def run_jobs(jobs: list[tuple[str, list[str], Path]], study: StudyArguments) -> 
 
     def one(job):
         name, cmd, log = job
+        out = Path(cmd[cmd.index("--output_dir") + 1])
+        if study.reuse_finished and ((out / "results.json").exists() or (out / "summary.json").exists()):
+            print(f"  {name}: reused from {out}", flush=True)
+            return
         log.parent.mkdir(parents=True, exist_ok=True)
         start = time.perf_counter()
         with log.open("w") as f:

@@ -16,6 +16,7 @@ env_kwargs: {user: scripted}
 max_turns: 8                        # expert episodes of these tasks take 4-6 agent turns
 max_new_tokens_per_turn: 160        # their longest expert turn is 132 tokens
 max_episode_tokens: 10240           # their expert episodes are 7.7K-9.0K tokens
+mask_truncated_episodes: true       # episodes cut by a budget (mostly garbage) carry no loss, only their reward 0
 
 output_dir: outputs/grpo-retail-tiny
 use_cpu: true
@@ -23,7 +24,7 @@ bf16: false
 gradient_checkpointing: false      # tiny model: recomputing activations costs more time than the memory it saves
 seed: 0
 max_steps: 16
-learning_rate: 3.0e-4
+learning_rate: 1.0e-4
 lr_scheduler_type: constant
 per_device_train_batch_size: 8
 gradient_accumulation_steps: 1
