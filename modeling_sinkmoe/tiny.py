@@ -3,7 +3,7 @@ checkpoint" tests. Nothing here downloads anything.
 
 The tokenizer is a byte-level BPE trained on text that installed packages ship (tau2's domain policies and tool
 sources), with TRL's Qwen2.5 chat template, so TRL recognizes it for tool-call parsing. The same call writes the same
-files byte for byte. Usage: `python -m modeling_sinkmoe.tiny OUT_DIR [--arch sinkmoe|gpt_oss|qwen3|llama]`.
+files byte for byte. Usage: `python -m modeling_sinkmoe.tiny OUT_DIR [--arch sinkmoe|gpt_oss|qwen3|llama] [--size tiny|small]`.
 """
 
 import argparse
@@ -28,6 +28,10 @@ SPECIAL_TOKENS = ["<|endoftext|>", "<|im_start|>", "<|im_end|>"]
 TOOL_TOKENS = ["<tool_call>", "</tool_call>", "<tool_response>", "</tool_response>"]
 VOCAB_SIZE = 1024
 SEED = 0
+# SinkMoe sizes. "small" is the warm-start policy of the CPU learning recipe: twice the width (the tiny one cannot
+# memorize six retail expert episodes well enough to solve them when sampled), the same attention width and layers,
+# so a retail-length forward costs about the same (attention over 7-9K tokens dominates it).
+SIZES = {"tiny": {}, "small": {"hidden_size": 128, "intermediate_size": 128}}
 
 
 def _corpus() -> list[str]:
@@ -97,11 +101,14 @@ def tiny_config(arch: str, tokenizer: PreTrainedTokenizerFast, **overrides):
     raise ValueError(f"unknown arch {arch!r}; choose one of sinkmoe, gpt_oss, qwen3, llama")
 
 
-def build_tiny_checkpoint(out_dir: str | Path, arch: str = "sinkmoe", seed: int = SEED, **config_overrides) -> Path:
-    """Write a random-init `arch` checkpoint plus tokenizer to `out_dir` and return the path."""
+def build_tiny_checkpoint(out_dir: str | Path, arch: str = "sinkmoe", seed: int = SEED, size: str = "tiny",
+                          **config_overrides) -> Path:
+    """Write a random-init `arch` checkpoint (of a SinkMoe `size`) plus tokenizer to `out_dir` and return the path."""
+    if size not in SIZES or (size != "tiny" and arch != "sinkmoe"):
+        raise ValueError(f"unknown size {size!r} for {arch}; SinkMoe sizes: {', '.join(SIZES)} (other archs: tiny)")
     out_dir = Path(out_dir)
     tokenizer = build_tokenizer()
-    config = tiny_config(arch, tokenizer, **config_overrides)
+    config = tiny_config(arch, tokenizer, **{**SIZES[size], **config_overrides})
     torch.manual_seed(seed)
     model = AutoModelForCausalLM.from_config(config, dtype=torch.float32)
     model.generation_config = GenerationConfig(
@@ -117,8 +124,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("out_dir")
     parser.add_argument("--arch", default="sinkmoe", choices=["sinkmoe", "gpt_oss", "qwen3", "llama"])
     parser.add_argument("--seed", type=int, default=SEED)
+    parser.add_argument("--size", default="tiny", choices=list(SIZES), help="SinkMoe size")
     args = parser.parse_args(argv)
-    path = build_tiny_checkpoint(args.out_dir, args.arch, args.seed)
+    path = build_tiny_checkpoint(args.out_dir, args.arch, args.seed, args.size)
     n_params = sum(p.numel() for p in AutoModelForCausalLM.from_pretrained(path).parameters())
     size = sum(f.stat().st_size for f in path.iterdir())
     print(f"wrote a {args.arch} tiny checkpoint to {path}: {n_params:,} parameters, {size / 1e6:.2f} MB on disk")

@@ -39,16 +39,16 @@ def cache_dir() -> Path:
     return Path(root).expanduser()
 
 
-def default_tiny_checkpoint() -> Path:
-    """The tiny SinkMoe checkpoint in the cache folder, built offline the first time (a few seconds)."""
+def default_tiny_checkpoint(size: str = "tiny") -> Path:
+    """A random-init SinkMoe checkpoint of `size` in the cache folder, built offline the first time (seconds)."""
     from modeling_sinkmoe.tiny import build_tiny_checkpoint
 
     root = cache_dir()
-    path = root / "tiny-sinkmoe"
+    path = root / ("tiny-sinkmoe" if size == "tiny" else f"{size}-sinkmoe")
     if not (path / COMPLETE_MARKER).exists():
         root.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(dir=root))
-        build_tiny_checkpoint(tmp)
+        build_tiny_checkpoint(tmp, size=size)
         (tmp / COMPLETE_MARKER).touch()
         shutil.rmtree(path, ignore_errors=True)
         os.replace(tmp, path)

@@ -38,6 +38,8 @@ class WarmStartArguments:
     episodes_per_task: int = field(default=1, metadata={"help": "Expert episodes recorded per task."})
     max_turns: int = field(default=40, metadata={"help": "Agent turns an expert episode may take."})
     max_episode_tokens: int = field(default=32768, metadata={"help": "Token budget of an expert episode."})
+    base_size: str = field(default="tiny", metadata={
+        "help": "Random-init SinkMoe size (`modeling_sinkmoe.tiny.SIZES`) built when model_name_or_path is null."})
     overwrite_output_dir: bool = field(default=False, metadata={"help": "Delete a previous run in output_dir first."})
 
 
@@ -96,6 +98,8 @@ def build(argv: list[str] | None = None):
     """Every check, the expert dataset and the `SFTTrainer`, before any training: `(trainer, summary)`."""
     from trl import SFTTrainer, get_peft_config
 
+    from modeling_sinkmoe.tiny import SIZES
+
     script, args, model_args = parse_args(argv)
     attn = ru.check_attn_implementation(model_args.attn_implementation)
     ru.check_output_dir(args.output_dir, args.resume_from_checkpoint, script.overwrite_output_dir)
@@ -103,7 +107,9 @@ def build(argv: list[str] | None = None):
         args.bf16 = False  # CPU bf16 autocast is slower here and too coarse for the tiny model's loss
     task_ids = ru.resolve_task_ids(script.domain, script.split, script.task_ids)
     # The dataset needs only the tokenizer: build it (and fail on its problems) before loading any weights.
-    model_path = str(model_args.model_name_or_path or ru.default_tiny_checkpoint())
+    if script.base_size not in SIZES:
+        raise ru.RecipeError(f"unknown base_size {script.base_size!r}; choose one of {', '.join(SIZES)}")
+    model_path = str(model_args.model_name_or_path or ru.default_tiny_checkpoint(script.base_size))
     tokenizer, eos_ids = ru.load_tokenizer(model_path)
     if not getattr(tokenizer, "chat_template", None):
         raise ru.RecipeError(f"checkpoint {model_path!r} has no chat template; expert episodes need one to render")

@@ -1,7 +1,9 @@
-# The default of `python recipes/sft_warmstart.py`: SFT of the tiny random-init SinkMoe on one expert episode of
-# each of the six retail train tasks the tiny GRPO default trains on (configs/tiny_cpu.yaml); three of them need
-# two writes. Loss on the agent's tokens only; sink_flex attention; CPU, fp32, a few minutes on 2 cores.
-model_name_or_path: null            # null = the tiny random-init SinkMoe checkpoint
+# The default of `python recipes/sft_warmstart.py`, and the warm start of the GRPO default (configs/tiny_cpu.yaml):
+# SFT of a random-init "small" SinkMoe (707K parameters) on one expert episode of each of the six retail train tasks
+# the GRPO default trains on; three of them need two writes. Loss on the agent's tokens only; sink_flex attention;
+# CPU, fp32, about 6 minutes on 2 cores.
+model_name_or_path: null            # null = a random-init SinkMoe of base_size, built offline
+base_size: small
 attn_implementation: sink_flex
 dtype: float32
 
