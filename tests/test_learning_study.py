@@ -52,7 +52,9 @@ def test_study_needs_a_fixed_task_set(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_grpo_raises_the_sampled_reward_and_the_control_does_not(tmp_path):
+    """The learning target of the project (README, "Result so far"). It does not hold yet: measured with 3 seeds,
+    GRPO +0.030 and the control +0.030 on average; this test is expected to fail until the recipe learns."""
     result = learning_study.main(["--seeds", "0", "--heldout_tasks", "0", "--output_dir", str(tmp_path)])
     (seed,) = result["seeds"]
-    assert seed["delta_grpo"] >= 0.1, seed
-    assert abs(seed["delta_control"]) <= 0.1, seed
+    assert seed["delta_grpo"] >= 0.15, seed
+    assert abs(seed["delta_control"]) <= 0.05, seed
