@@ -43,19 +43,12 @@ class RetailArguments:
 
 
 def parse_args(argv: list[str] | None = None):
-    from trl import ModelConfig, TrlParser
+    from trl import ModelConfig
 
     from trainer import MultiTurnGRPOConfig
 
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if "--config" not in argv:
-        argv = ["--config", str(DEFAULT_CONFIG), *argv]
-    parser = TrlParser((RetailArguments, MultiTurnGRPOConfig, ModelConfig))
-    try:
-        script, args, model_args = parser.parse_args_and_config(argv)
-    except (ValueError, TypeError, FileNotFoundError) as e:  # argparse's own errors already exit with a message
-        raise ru.RecipeError(str(e).strip().splitlines()[0]) from e
-    ru.check_field_types(script, model_args)
+    script, args, model_args = ru.parse_recipe_args((RetailArguments, MultiTurnGRPOConfig, ModelConfig),
+                                                    DEFAULT_CONFIG, argv)
     return script, args, model_args
 
 

@@ -96,9 +96,8 @@ def run_jobs(jobs: list[tuple[str, list[str], Path]], study: StudyArguments) -> 
 
 
 def main(argv: list[str] | None = None) -> dict:
-    from transformers import HfArgumentParser
-
     import grpo_retail
+    from transformers import HfArgumentParser
 
     (study,) = HfArgumentParser(StudyArguments).parse_args_into_dataclasses(argv)
     script, args, model_args = grpo_retail.parse_args(["--config", study.config, "--output_dir", study.output_dir])

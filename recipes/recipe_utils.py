@@ -111,6 +111,21 @@ def load_model(name_or_path: str | None, attn_implementation: str, dtype: str | 
     return model, tokenizer, path
 
 
+def parse_recipe_args(dataclasses_: tuple, default_config: Path, argv: list[str] | None) -> tuple:
+    """TrlParser over `dataclasses_` with `--config default_config` unless one is given; bad values -> RecipeError."""
+    from trl import TrlParser
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--config" not in argv:
+        argv = ["--config", str(default_config), *argv]
+    try:
+        parsed = TrlParser(dataclasses_).parse_args_and_config(argv)
+    except (ValueError, TypeError, FileNotFoundError) as e:  # argparse's own errors already exit with a message
+        raise RecipeError(str(e).strip().splitlines()[0]) from e
+    check_field_types(parsed[0], parsed[-1])
+    return parsed
+
+
 def resolve_task_ids(domain: str, split: str, task_ids: list[str] | None) -> list[str]:
     """`task_ids` checked against the domain (all named, unknown ones listed), or the whole split."""
     from envs.tasks import domain_data, split_ids

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -44,17 +43,9 @@ class WarmStartArguments:
 
 
 def parse_args(argv: list[str] | None = None):
-    from trl import ModelConfig, SFTConfig, TrlParser
+    from trl import ModelConfig, SFTConfig
 
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if "--config" not in argv:
-        argv = ["--config", str(DEFAULT_CONFIG), *argv]
-    parser = TrlParser((WarmStartArguments, SFTConfig, ModelConfig))
-    try:
-        script, args, model_args = parser.parse_args_and_config(argv)
-    except (ValueError, TypeError, FileNotFoundError) as e:
-        raise ru.RecipeError(str(e).strip().splitlines()[0]) from e
-    ru.check_field_types(script, model_args)
+    script, args, model_args = ru.parse_recipe_args((WarmStartArguments, SFTConfig, ModelConfig), DEFAULT_CONFIG, argv)
     if isinstance(script.env_kwargs, str):
         script.env_kwargs = json.loads(script.env_kwargs)
     return script, args, model_args
