@@ -34,7 +34,9 @@ class CachedGenerate:
 
     def __init__(self, model_context, generation_config, eos_token_ids: list[int], max_cached_tokens: int = 1 << 20,
                  batched=None, min_prompt_tokens: int = 0):
-        self.model_context, self.generation_config = model_context, generation_config
+        self.model_context = model_context
+        self.generation_config = copy.deepcopy(generation_config)  # TRL's own stays as it is
+        self.generation_config.return_dict_in_generate, self.generation_config.use_cache = True, True
         self.eos_token_ids, self.max_cached_tokens = list(eos_token_ids), max_cached_tokens
         # Short prompts: one batched generate (no cache) beats batch-1 calls whose decode cannot be shared.
         self.batched, self.min_prompt_tokens = batched, min_prompt_tokens
@@ -75,7 +77,7 @@ class CachedGenerate:
         input_ids = torch.tensor([prompt], device=device)
         kwargs = {"cache": cache} if cache is not None else {}
         out = model.generate(input_ids, attention_mask=torch.ones_like(input_ids), generation_config=self.generation_config,
-                             return_dict_in_generate=True, use_cache=True, **kwargs)
+                             **kwargs)
         reply = out.sequences[0, len(prompt) :].tolist()
         self.processed_tokens += len(prompt) - cached + max(len(reply) - 1, 0)
         end = next((i for i, t in enumerate(reply) if t in self.eos_token_ids), None)
