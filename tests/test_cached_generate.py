@@ -100,3 +100,30 @@ def test_trainer_rollouts_with_and_without_kv_reuse_are_identical(tiny_checkpoin
     assert [e.token_ids for e in episodes[True]] == [e.token_ids for e in episodes[False]]
     assert [e.env_mask for e in episodes[True]] == [e.env_mask for e in episodes[False]]
     assert max(e.turns for e in episodes[True]) > 1
+
+
+@pytest.mark.parametrize("attn", ["sink_flex", "eager"])
+def test_sampled_logprobs_with_reuse_agree_with_the_training_forward(attn, tiny_checkpoint):
+    """Sampling on a reused cache over several turns: each sampled token's logprob equals the one a full forward of
+    the final sequence gives (TRL's old-logprob pass: temperature-scaled logits, no cache), in fp32."""
+    model = AutoModelForCausalLM.from_pretrained(tiny_checkpoint(), attn_implementation=attn).eval()
+    temperature = 0.7
+    config = GenerationConfig(do_sample=True, temperature=temperature, top_k=0, top_p=1.0, max_new_tokens=8,
+                              eos_token_id=[EOS], pad_token_id=0)
+    generate = CachedGenerate(lambda: contextlib.nullcontext(model), config, [EOS], return_logprobs=True)
+    torch.manual_seed(1)
+    reset = torch.randint(5, 900, (150,)).tolist()
+    prompts, sampled = [reset, reset], [[], []]  # sampled: (position, token, rollout logprob) per episode
+    for _ in range(3):
+        replies, logprobs = generate(prompts)
+        for i, (p, r, lp) in enumerate(zip(prompts, replies, logprobs, strict=True)):
+            assert len(lp) == len(r) > 0
+            sampled[i] += [(len(p) + j, t, x) for j, (t, x) in enumerate(zip(r, lp, strict=True))]
+        prompts = [p + r + torch.randint(5, 900, (15,)).tolist() for p, r in zip(prompts, replies, strict=True)]
+    for prompt, tokens in zip(prompts, sampled, strict=True):
+        with torch.no_grad():
+            logits = model(torch.tensor([prompt]), use_cache=False).logits[0].float() / temperature
+        train = logits.log_softmax(-1)
+        diffs = [abs(train[pos - 1, tok].item() - x) for pos, tok, x in tokens]
+        assert prompt[tokens[0][0]] == tokens[0][1]
+        assert max(diffs) < 1e-4, max(diffs)

@@ -7,7 +7,8 @@ the snapshot of a reset prompt that several prompts of this call share), and han
 which then processes only the tokens after it. Prompts run one at a time (batch 1), so no padding enters any
 cache and the tokens are the ones a cacheless run would give (greedy: identical; tests check it). Caches of
 episodes that were not continued in a call are dropped; `max_cached_tokens` bounds the rest (past it, an episode
-is simply prefilled again next turn).
+is simply prefilled again next turn). With `return_logprobs`, it also returns each sampled token's logprob under
+the temperature-scaled logits (what TRL's training forward computes), so rollout and training numerics can be compared.
 
 It is for the unsharded HF path: under FSDP or DeepSpeed ZeRO-3 every forward is collective and ranks must make
 the same calls, and vLLM caches prefixes itself, so the trainer uses TRL's batched generate there.
@@ -33,10 +34,12 @@ class CachedGenerate:
     """`__call__(prompts) -> (sampled ids per prompt, None)`; `model_context()` yields the model to generate with."""
 
     def __init__(self, model_context, generation_config, eos_token_ids: list[int], max_cached_tokens: int = 1 << 20,
-                 batched=None, min_prompt_tokens: int = 0):
+                 batched=None, min_prompt_tokens: int = 0, return_logprobs: bool = False):
         self.model_context = model_context
         self.generation_config = copy.deepcopy(generation_config)  # TRL's own stays as it is
         self.generation_config.return_dict_in_generate, self.generation_config.use_cache = True, True
+        self.return_logprobs = return_logprobs
+        self.generation_config.output_logits = return_logprobs  # raw logits, before any logits processor
         self.eos_token_ids, self.max_cached_tokens = list(eos_token_ids), max_cached_tokens
         # Short prompts: one batched generate (no cache) beats batch-1 calls whose decode cannot be shared.
         self.batched, self.min_prompt_tokens = batched, min_prompt_tokens
@@ -48,13 +51,13 @@ class CachedGenerate:
         """Forget every cache (the weights changed, or a new batch of episodes starts)."""
         self.entries = []
 
-    def __call__(self, prompts: list[list[int]]) -> tuple[list[list[int]], None]:
+    def __call__(self, prompts: list[list[int]]) -> tuple[list[list[int]], list[list[float]] | None]:
         self.calls += 1
         if self.batched is not None and max(map(len, prompts)) < self.min_prompt_tokens:
             self.entries = []
             return self.batched(prompts)
         kept: list[_Entry] = []
-        replies = []
+        replies, logprobs = [], []
         with self.model_context() as model, torch.no_grad():
             shared = self._shared_snapshots(model, prompts)
             bases = [self._longest_prefix(p, shared) or self._longest_prefix(p, self.entries) for p in prompts]
@@ -64,15 +67,16 @@ class CachedGenerate:
                 if base is not None:  # generate extends a cache in place: the last prompt to use one moves it
                     users[id(base)] -= 1
                     cache = base.cache if users[id(base)] == 0 else copy.deepcopy(base.cache)
-                reply, cache = self._generate(model, prompt, cache, 0 if base is None else len(base.ids))
+                reply, cache, reply_logprobs = self._generate(model, prompt, cache, 0 if base is None else len(base.ids))
                 replies.append(reply)
+                logprobs.append(reply_logprobs)
                 cached, sequence = cache.get_seq_length(), prompt + reply
                 if cached <= len(sequence) and sum(len(e.ids) for e in kept) + cached <= self.max_cached_tokens:
                     kept.append(_Entry(sequence[:cached], cache))
         self.entries = kept  # episodes that ended (not continued in this call) give their caches back
-        return replies, None
+        return replies, (logprobs if self.return_logprobs else None)
 
-    def _generate(self, model, prompt: list[int], cache, cached: int) -> tuple[list[int], Any]:
+    def _generate(self, model, prompt: list[int], cache, cached: int) -> tuple[list[int], Any, list[float] | None]:
         device = next(model.parameters()).device
         input_ids = torch.tensor([prompt], device=device)
         kwargs = {"cache": cache} if cache is not None else {}
@@ -81,7 +85,13 @@ class CachedGenerate:
         reply = out.sequences[0, len(prompt) :].tolist()
         self.processed_tokens += len(prompt) - cached + max(len(reply) - 1, 0)
         end = next((i for i, t in enumerate(reply) if t in self.eos_token_ids), None)
-        return (reply if end is None else reply[: end + 1]), out.cache
+        reply = reply if end is None else reply[: end + 1]
+        logprobs = None
+        if self.return_logprobs:
+            temperature = self.generation_config.temperature or 1.0
+            logits = torch.cat(out.logits[: len(reply)]).float() / temperature
+            logprobs = logits.log_softmax(-1).gather(-1, torch.tensor(reply, device=logits.device)[:, None])[:, 0].tolist()
+        return reply, out.cache, logprobs
 
     def _shared_snapshots(self, model, prompts: list[list[int]]) -> list[_Entry]:
         """Caches of the reset prompts that two or more prompts of this call start with and no entry covers yet."""
