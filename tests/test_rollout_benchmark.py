@@ -14,16 +14,14 @@ import rollout_benchmark as rb  # noqa: E402
 
 def test_scripts_rebuild_the_expert_episode_token_for_token():
     """Observations are cut from the recorded episode: the expert's replies put back in between give it again."""
-    from trainer.expert import record_expert_episodes  # noqa: F401  (imported by record_scripts; fail early here)
-
-    tokenizer, eos = ru.load_tokenizer(str(ru.default_tiny_checkpoint()))
     import gymnasium
 
     import envs
     from envs.tasks import get_task
-    from trainer.expert import ExpertBudgets
+    from trainer.expert import ExpertBudgets, record_expert_episodes
     from trainer.rendering import ChatRenderer
 
+    tokenizer, eos = ru.load_tokenizer(str(ru.default_tiny_checkpoint()))
     (episode,), _ = record_expert_episodes(
         lambda: gymnasium.make(rb.ENV_ID, user="scripted"), ChatRenderer(tokenizer, eos), [{"task_id": "66"}],
         lambda row: envs.OracleAgent(get_task("retail", row["task_id"]), "retail"), ExpertBudgets())
