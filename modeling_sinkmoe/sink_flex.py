@@ -3,7 +3,9 @@
 Registered on import as ``attn_implementation="sink_flex"`` (attention function and mask function). Semantics are
 eager attention with a zero-value sink logit ``s_h`` per head: ``O = sigmoid(lse - s_h) * O_std`` with ``lse`` the
 fp32 log-sum-exp of the visible scores, mask = causal AND (sliding window OR key < p) AND padding (p is
-``config.visible_prefix_length``, 0 for models without it). Models without sinks (``s_aux=None``) get plain attention.
+``config.visible_prefix_length``, 0 for models without it). Models without sinks (``s_aux=None``) get plain attention;
+when their mask is plain causal over each row's contiguous real tokens (Llama, Qwen3 training and prefill), that is
+PyTorch's fused SDPA (:func:`_sdpa_causal`: the kernel the ``sdpa`` backend runs, memory linear in S).
 
 Kernels (see :func:`_select_kernel`): ``flex`` = compiled FlexAttention (:mod:`.flex_cuda`: one compiled region
 with dynamic lengths, the mask as data, cached block tables, the sink as an extra key so the output is rounded
@@ -116,6 +118,49 @@ def _as_mask(attention_mask, module, query, key, sliding_window) -> SinkFlexMask
     )
 
 
+def _plain_causal_rows(mask, query, key) -> list[tuple[int, int]] | None:
+    """Each row's ``[start, end)`` of real tokens when the mask is plain causal attention over them, else None.
+
+    Plain causal: a square, unshifted, analytic SinkFlexMask whose window (if any) covers every key, and whose padding
+    leaves each row's real tokens contiguous (left or right padding, as batched training and prefill have). Queries
+    outside ``[start, end)`` are padding; they get zeros.
+    """
+    if not isinstance(mask, SinkFlexMask) or mask.extra is not None or mask.q_offset or mask.kv_offset:
+        return None
+    q_len, kv_len = query.shape[2], key.shape[2]
+    if q_len != kv_len or mask.q_len != q_len or mask.kv_len != kv_len or q_len <= DECODE_MAX_QUERIES:
+        return None
+    if mask.window is not None and mask.window < kv_len:
+        return None
+    if mask.padding is None:
+        return [(0, kv_len)] * query.shape[0]
+    if "causal_rows" not in mask.cache:  # one host sync per mask (not per layer)
+        real = mask.padding.to(torch.int32).cpu()
+        rows = [(s, s + c) for s, c in zip(real.argmax(1).tolist(), real.sum(1).tolist(), strict=True)]
+        contiguous = all(bool(real[b, s:e].all()) for b, (s, e) in enumerate(rows))
+        mask.cache["causal_rows"] = rows if contiguous else None
+    return mask.cache["causal_rows"]
+
+
+def _sdpa_causal(query, key, value, rows, scale) -> torch.Tensor:
+    """No sinks, plain causal: PyTorch's fused SDPA (flash on CPU and CUDA; memory linear in S), per row's real span.
+
+    Exact, and the same kernel transformers' ``sdpa`` backend runs for unpadded batches; padded batches run one
+    call per row over its real tokens instead of materializing a [B, 1, S, S] mask.
+    """
+    sdpa = torch.nn.functional.scaled_dot_product_attention
+    gqa = query.shape[1] != key.shape[1]
+    if all(r == (0, key.shape[2]) for r in rows):
+        return sdpa(query, key, value, is_causal=True, scale=scale, enable_gqa=gqa)
+    out = query.new_zeros(*query.shape[:3], value.shape[-1])
+    for b, (start, end) in enumerate(rows):
+        if end > start:
+            span = slice(start, end)
+            out[b, :, span] = sdpa(query[b : b + 1, :, span], key[b : b + 1, :, span], value[b : b + 1, :, span],
+                                   is_causal=True, scale=scale, enable_gqa=gqa)[0]
+    return out
+
+
 def sink_flex_attention_forward(
     module: torch.nn.Module,
     query: torch.Tensor,
@@ -148,6 +193,8 @@ def sink_flex_attention_forward(
     needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (query, key, value, s_aux))
     kernel = _select_kernel(module, query, needs_grad)
 
+    if s_aux is None and (rows := _plain_causal_rows(mask, query, key)) is not None:
+        return _sdpa_causal(query, key, value, rows, scale).transpose(1, 2).contiguous(), None
     if kernel == "flex" and not isinstance(mask, torch.Tensor):
         out = _flex(query, key, value, mask, scale, s_aux)
     else:

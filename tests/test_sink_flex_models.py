@@ -112,6 +112,50 @@ def test_forward_backward_matches_eager_fp32(arch, small_blocks, monkeypatch):
         assert all(ours.model.layers[i].self_attn.sinks.grad.abs().max() > 1e-4 for i in range(2))
 
 
+PADDINGS = {"none": [], "left": [(1, 0, 5)], "right": [(0, 30, 37)], "both_and_empty": [(0, 0, 37), (1, 0, 4)],
+            "hole": [(1, 10, 12)]}
+
+
+@pytest.mark.parametrize("padding", PADDINGS)
+def test_models_without_sinks_hand_plain_causal_masks_to_fused_sdpa(padding, monkeypatch):
+    """No sinks and causal attention over each row's contiguous real tokens: PyTorch's fused SDPA runs (per row when
+    padded) instead of the blockwise kernel, still equal to eager on every real token, loss and gradient. A hole in a
+    row's real tokens is not plain causal: blockwise runs."""
+    from modeling_sinkmoe import sink_flex
+
+    used = {"sdpa": 0, "blockwise": 0}
+
+    def counting(name, fn):
+        def call(*args, **kwargs):
+            used[name] += 1
+            return fn(*args, **kwargs)
+        return call
+
+    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention",
+                        counting("sdpa", torch.nn.functional.scaled_dot_product_attention))
+    monkeypatch.setattr(sink_flex, "blockwise_attention", counting("blockwise", sink_flex.blockwise_attention))
+    eager, ours = _pair("qwen3")
+    ids = torch.randint(0, 128, (2, 37), generator=torch.Generator().manual_seed(3))
+    attn = torch.ones_like(ids)
+    for row, start, end in PADDINGS[padding]:
+        attn[row, start:end] = 0
+    labels = ids.masked_fill(attn == 0, -100)
+    labels[:, 1:][attn[:, :-1] == 0] = -100  # predicted from a padding position, whose output means nothing
+    out_e, out_o = (m(input_ids=ids, attention_mask=attn, labels=labels) for m in (eager, ours))
+    valid = attn.bool()
+    torch.testing.assert_close(out_o.logits[valid], out_e.logits[valid], atol=1e-5, rtol=0)
+    out_e.loss.backward()
+    out_o.loss.backward()
+    for (name, p), q in zip(eager.named_parameters(), ours.parameters(), strict=True):
+        torch.testing.assert_close(q.grad, p.grad, atol=1e-5, rtol=0, msg=lambda m, n=name: f"{n}: {m}")
+    layers = ours.config.num_hidden_layers
+    if padding == "hole":
+        assert used == {"sdpa": 0, "blockwise": layers}
+    else:
+        rows_per_call = 1 if padding == "none" else 2 - (padding == "both_and_empty")  # an empty row is skipped
+        assert used == {"sdpa": layers * rows_per_call, "blockwise": 0}
+
+
 def _fp64_reference_error(eager_bf16, ours_bf16, ids, attn):
     ref = AutoModelForCausalLM.from_config(
         eager_bf16.config, attn_implementation="eager", experts_implementation="eager", dtype=torch.float64
