@@ -1,7 +1,7 @@
 """Two CPU processes (gloo) under `accelerate launch`.
 
-Fast: DDP where one rank's episodes last 1 turn and the other's 4: both ranks make the same number of generate calls
-with the same batch size, and training finishes (no hang).
+Fast: DDP where one rank's episodes last 1 turn and the other's 4: both ranks make the same number of (KV-cached)
+generate calls with the same batch size, and training finishes (no hang).
 
 Slow (`-m slow`): the same steps under 1 process (batch 2B) and under 2 processes (batch B each), DDP and FSDP2, on
 the same scripted episodes: the same episodes at the same global batch positions; the loss of step 1, and of step 2
@@ -52,6 +52,7 @@ def test_two_processes_with_uneven_episodes(tiny_checkpoint, tmp_path):
     turns = [set(r["turns"]) for r in results]
     assert turns == [{1}, {4}]  # rank 0 finishes after 1 turn, rank 1 after 4
     assert results[0]["generate_calls"] == results[1]["generate_calls"] == STEPS * 4
+    assert all(r["kv_cached_tokens"] > 0 for r in results)  # the rollouts ran on CachedGenerate
     assert results[0]["padded_prompts"] == STEPS * 3 * G and results[1]["padded_prompts"] == 0
     assert results[0]["global_step"] == results[1]["global_step"] == STEPS
     assert all(r["distributed"] == ["MULTI_CPU", 2, "gloo"] for r in results)
@@ -192,7 +193,7 @@ def main(checkpoint: str, out_dir: str) -> None:
         output_dir=out_dir, per_device_train_batch_size=G, num_generations=G, max_steps=STEPS, learning_rate=1e-3,
         max_new_tokens_per_turn=4, max_episode_tokens=256, turn_truncation="continue", shuffle_dataset=False,
         report_to=[], use_cpu=True, save_strategy="no", activation_checkpointing=False, disable_tqdm=True,
-        logging_steps=1, log_episodes_steps=1,
+        logging_steps=1, log_episodes_steps=1, kv_cache_min_prompt_tokens=0,  # KV-cached generate at any length
     )
     model = AutoModelForCausalLM.from_pretrained(checkpoint, attn_implementation="eager")
     trainer = MultiTurnGRPOTrainer(model, args, env_factory=TurnsEnv,
@@ -201,6 +202,7 @@ def main(checkpoint: str, out_dir: str) -> None:
     trainer.train()
     worker, rank = trainer.rollout_worker, trainer.accelerator.process_index
     result = {"generate_calls": worker.generate_calls, "padded_prompts": worker.padded_prompts,
+              "kv_cached_tokens": getattr(worker.generate, "processed_tokens", None),
               "turns": [e.turns for e in trainer.last_episodes], "global_step": trainer.state.global_step,
               "distributed": [str(trainer.accelerator.distributed_type).split(".")[-1],
                               trainer.accelerator.num_processes, torch.distributed.get_backend()]}
