@@ -220,7 +220,7 @@ def main(argv: list[str] | None = None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         generates, cached = build_trainer(model, tokenizer, task_ids, script.reply_tokens, script.group_size, tmp)
         n = len(scripts) * script.group_size
-        result = {"model": model_path if script.model_name_or_path else "tiny SinkMoe (random init)",
+        result = {"model": Path(model_path).name if script.model_name_or_path else "tiny SinkMoe (random init)",
                   "parameters": sum(p.numel() for p in model.parameters()), "attn_implementation": attn,
                   "task_ids": task_ids, "group_size": script.group_size, "episodes": n,
                   "reply_tokens": script.reply_tokens, "turns": [s.turns for s in scripts],
