@@ -13,7 +13,12 @@ The trainer plugs into GRPOTrainer through its public (experimental) `rollout_fu
   `._dist` (`summon_full_params`, `is_zero3`), `.use_vllm`, `.use_transformers_continuous_batching`, and
   `trl.models.utils.unwrap_model_for_generation`, entered as `_generate_single_turn` enters them;
 - the batch keys `_compute_loss` reads: `prompt_ids`/`prompt_mask` (left-padded), `completion_ids`/
-  `completion_mask` (right-padded), `tool_mask`, `advantages`, `old_per_token_logps`, `ref_per_token_logps`.
+  `completion_mask` (right-padded), `tool_mask`, `advantages`, `old_per_token_logps`, `ref_per_token_logps`;
+- for packed updates (`trainer/packing.py`): `GRPOTrainer._get_per_token_logps_and_entropies(model, input_ids,
+  attention_mask, logits_to_keep, batch_size, compute_entropy, compute_aux_loss, **multimodal)`, overridden (the
+  policy, old and reference passes all go through it), and the fused LM head TRL patches onto the policy and the
+  reference model (`model(..., labels=..., fused_lm_head=True)` -> `.log_probs`, `.entropy`; it runs the backbone
+  `base_model` with `use_cache=False`), under `.accelerator.autocast()`.
 """
 
 from __future__ import annotations
@@ -24,6 +29,8 @@ from typing import Any
 
 import torch
 import trl
+
+from trainer.packing import RowOutput
 
 TRL_VERSION = "1.16"
 if not trl.__version__.startswith(TRL_VERSION + "."):
@@ -39,6 +46,59 @@ class GRPOHooks:
         # string keeps TRL on its plain-decode path, so it never parses a whole multi-turn completion as one reply.
         proxies = [{**row, "prompt": str(row.get("task_id", i))} for i, row in enumerate(inputs)]
         return super()._generate_and_score_completions(proxies)
+
+    def _get_per_token_logps_and_entropies(self, model, input_ids, attention_mask, logits_to_keep, batch_size=None,
+                                           compute_entropy=False, compute_aux_loss=False, **multimodal):
+        """Packed rows (`trainer/packing.py`) where `self.update_packer` takes the call; TRL's padded forward in
+        chunks of `batch_size` otherwise (packed rows are the chunks then). Multimodal inputs stay padded."""
+        packer = getattr(self, "update_packer", None)
+        if packer is not None and all(v is None for v in multimodal.values()):
+            forward = PackedForward(self, model, compute_entropy, compute_aux_loss)
+            out = packer.logps(forward, input_ids, attention_mask, logits_to_keep)
+            if out is not None:
+                return out
+        return super()._get_per_token_logps_and_entropies(
+            model, input_ids, attention_mask, logits_to_keep, batch_size=batch_size, compute_entropy=compute_entropy,
+            compute_aux_loss=compute_aux_loss, **multimodal)
+
+
+class PackedForward:
+    """One packed row `[1, L]` through TRL's fused LM head (temperature, fp32 head cast) with per-document position
+    ids and no attention mask: `RowOutput(log_probs [1, L - 1], entropy, router logits per layer)`."""
+
+    def __init__(self, trainer, model, entropy: bool, router_logits: bool):
+        self.trainer, self.model, self.entropy, self.router_logits = trainer, model, entropy, router_logits
+        unwrapped = trainer.accelerator.unwrap_model(model)
+        self.causal_lm = unwrapped.get_base_model() if hasattr(unwrapped, "get_base_model") else unwrapped
+        self.key = id(self.causal_lm)
+        self.config = self.causal_lm.config.get_text_config()
+        self.attn_implementation = self.causal_lm.config._attn_implementation
+        dtype = next(self.causal_lm.parameters()).dtype
+        self.fp32 = dtype == torch.float32 and trainer.accelerator.mixed_precision == "no"
+
+    def __call__(self, input_ids, position_ids, labels) -> RowOutput:
+        captured = []
+        hook = None
+        if self.router_logits:  # the fused head keeps only its own (per-row) aux loss; the packer needs the logits
+            hook = self.causal_lm.base_model.register_forward_hook(
+                lambda module, args, output: captured.append(output.router_logits))
+        kwargs = {"output_router_logits": True} if self.router_logits else {}
+        try:
+            with self.trainer.accelerator.autocast():
+                out = self.model(input_ids=input_ids, position_ids=position_ids, labels=labels, fused_lm_head=True,
+                                 **kwargs)
+        finally:
+            if hook is not None:
+                hook.remove()
+        return RowOutput(out.log_probs, out.entropy if self.entropy else None, captured[-1] if captured else None)
+
+    def global_max(self, values: list[int]) -> list[int]:
+        """Element-wise max over processes (every process calls it at the same point)."""
+        accelerator = self.trainer.accelerator
+        if accelerator.num_processes == 1:
+            return list(values)
+        local = torch.tensor([values], device=accelerator.device)
+        return accelerator.gather(local).amax(0).tolist()
 
 
 def current_rows(trainer) -> list[dict[str, Any]]:

@@ -63,6 +63,26 @@ class MultiTurnGRPOConfig(GRPOConfig):
         default=1 << 20,
         metadata={"help": "Bound on the tokens held in rollout KV caches; past it an episode is prefilled again."},
     )
+    # Update.
+    pack_updates: bool = field(
+        default=True,
+        metadata={
+            "help": "Padding-free updates: the policy, old and reference logprob passes run on rows that concatenate "
+            "whole episodes (positions restarting per episode, so the attention gets a document mask) instead of "
+            "TRL's padded [B, T] batch; the results go back to TRL's layout and TRL's loss is unchanged "
+            "(trainer/packing.py). Used where the attention implementation has an exact packed path (sink_flex, "
+            "eager, sdpa, flex_attention, flash_attention_2/3) and a one-time probe on the model confirms it; "
+            "otherwise the update stays padded, with one log line."
+        },
+    )
+    max_packed_tokens: int | None = field(
+        default=None,
+        metadata={
+            "help": "Token budget of one packed row. None: the longest episode of the batch, so no row is longer than "
+            "TRL's padded rows and long episodes keep rows of their own (sink_flex visits every causal tile of a "
+            "row holding several episodes). An episode longer than the budget gets a row of its own."
+        },
+    )
     success_threshold: float = field(
         default=1.0,
         metadata={"help": "An episode whose reward is at least this counts as a success (tau2 pass: 1.0)."},
@@ -128,6 +148,8 @@ class MultiTurnGRPOConfig(GRPOConfig):
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.turn_truncation not in TURN_TRUNCATION_MODES:
             raise ValueError(f"turn_truncation must be one of {TURN_TRUNCATION_MODES}, got {self.turn_truncation!r}")
+        if self.max_packed_tokens is not None and self.max_packed_tokens < 1:
+            raise ValueError(f"max_packed_tokens must be >= 1 or None, got {self.max_packed_tokens}")
         if self.log_episodes_steps < 0 or self.reward_window < 1:
             raise ValueError("log_episodes_steps must be >= 0 and reward_window >= 1")
         if self.remove_unused_columns:

@@ -4,7 +4,9 @@ GRPOTrainer keeps everything after generation: reference/old logprobs, group-nor
 loss, vLLM weight sync, logging. This class replaces generation with the rollout worker through TRL's
 `rollout_func` (the env's final reward reaches TRL as the one reward function, `env_reward`; the per-token
 `env_mask` keeps env and template tokens out of the loss), and adds episode metrics, timing and the episode JSONL.
-TRL internals are reached only through `trainer/adapter.py`. It does not implement a new loss.
+Its logprob passes (policy, old, reference) run padding-free on packed rows where the attention allows it
+(`pack_updates`, `trainer/packing.py`). TRL internals are reached only through `trainer/adapter.py`. It does not
+implement a new loss.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from trainer.cached_generate import CachedGenerate
 from trainer.config import MultiTurnGRPOConfig
 from trainer.episode import Episode
 from trainer.metrics import EpisodeMetrics, step_line
+from trainer.packing import UpdatePacker
 from trainer.rendering import ChatRenderer
 from trainer.rollout import RolloutWorker
 
@@ -133,6 +136,7 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
                                       min_prompt_tokens=args.kv_cache_min_prompt_tokens)
         self.rollout_worker = RolloutWorker(self.env_factory, self.renderer, generate, args, self.accelerator,
                                             first_env=first_env)
+        self.update_packer = UpdatePacker(args.max_packed_tokens) if args.pack_updates else None
         self.episode_metrics = EpisodeMetrics(self.accelerator, args.success_threshold, args.reward_window)
         self.episodes_path = Path(args.output_dir) / EPISODES_FILE
         self.last_episodes: list[Episode] = []
