@@ -8,8 +8,16 @@ median step time and tokens/s. OOM, timeouts and crashes are reported per point;
 Outputs in ``--out``: ``memory_benchmark.{json,csv,md,png}``; ``--numerics`` adds ``bench_numerics.py``'s
 bf16 error and rollout/training agreement tables.
 
+``--mode grpo`` measures one real ``MultiTurnGRPOTrainer`` step instead (TRL's batch building, logprob passes, loss,
+backward and optimizer step; the trainer's defaults, activation checkpointing included) on synthetic multi-turn
+episodes: ``--episodes`` lists batches, each ``LENxN[+LENxN...]`` (a group of N episodes of LEN tokens per term:
+a quarter prompt, then sampled turns of 64 tokens between observations of 192), handed to the trainer in place of
+its rollout. ``--packing padded packed`` runs each with TRL's padded update and with packed rows
+(``pack_updates``); ``step_s`` is the trainer's ``time/update_s``, the peak covers the whole step.
+
     python recipes/memory_benchmark.py --backends eager sink_flex --lengths 1024 2048 4096 8192
     python recipes/memory_benchmark.py --device cuda --presets gpt-oss-20b-4l --backends eager flex_attention sink_flex
+    python recipes/memory_benchmark.py --mode grpo --backends sink_flex --episodes 8192x2 1024x2+8192x2
 
 Presets are config factories in ``PRESETS``; add one to benchmark another shape.
 """
@@ -83,6 +91,8 @@ PRESETS = {
     "qwen3-small": qwen3_small,
 }
 BACKENDS = ("eager", "sdpa", "flex_attention", "sink_flex")
+PACKINGS = ("padded", "packed")
+SAMPLED_TOKENS, OBSERVED_TOKENS = 64, 192  # turn structure of the synthetic GRPO episodes
 
 
 @dataclasses.dataclass
@@ -100,6 +110,13 @@ class Point:
     step_s: float | None = None  # median of --steps steps (CUDA: after one untimed warm-up step that compiles)
     tokens_per_s: float | None = None
     load_avg: float | None = None  # 1-minute load average when the point finished: timings on a busy machine lie
+    mode: str = "step"  # step: forward + backward with labels; grpo: one MultiTurnGRPOTrainer step
+    episodes: str | None = None  # grpo: the batch, "LENxN[+LENxN...]" (one group of N episodes per term)
+    packing: str | None = None  # grpo: padded (TRL's [B, T] update) | packed (pack_updates)
+    beta: float = 0.0  # grpo: KL coefficient (> 0 adds the reference model's logprob pass)
+    tokens: int | None = None  # grpo: real tokens of the batch
+    padded_tokens: int | None = None  # grpo: B x T of TRL's padded layout
+    rows: int | None = None  # grpo, packed: rows of the policy pass
 
 
 def _status_kb(field: str) -> int:
@@ -148,6 +165,8 @@ class _Memory:
 
 def run_point(point: Point, seed: int, steps: int) -> Point:
     """One measurement, in this process (the worker side)."""
+    if point.mode == "grpo":
+        return run_grpo_point(point, seed, steps)
     import torch
     from transformers import AutoModelForCausalLM
 
@@ -190,6 +209,113 @@ def run_point(point: Point, seed: int, steps: int) -> Point:
     )
 
 
+def parse_episodes(spec: str) -> list[tuple[int, int]]:
+    """``"1024x2+8192x2"`` -> ``[(1024, 2), (8192, 2)]``: (tokens per episode, episodes in the group)."""
+    try:
+        groups = [tuple(int(v) for v in term.split("x")) for term in spec.split("+")]
+    except ValueError:
+        groups = []
+    if not groups or any(len(g) != 2 or g[0] < 2 or g[1] < 2 for g in groups):
+        raise SystemExit(f"error: --episodes {spec!r}: expected LENxN[+LENxN...] with LEN >= 2 and N >= 2")
+    if len({n for _, n in groups}) != 1:
+        raise SystemExit(f"error: --episodes {spec!r}: every group needs the same N (GRPO's num_generations)")
+    return groups
+
+
+def synthetic_episodes(groups: list[tuple[int, int]], vocab: int, seed: int) -> list:
+    """Multi-turn episodes of exactly the given lengths: a quarter prompt, then sampled turns (loss tokens) between
+    observations; rewards differ inside a group, so advantages are not zero."""
+    import torch
+
+    from trainer import Episode
+
+    g = torch.Generator().manual_seed(seed)
+    episodes = []
+    for task, (length, n) in enumerate(groups):
+        for j in range(n):
+            e = Episode(row={"task_id": str(task)}, prompt_ids=torch.randint(3, vocab, (max(1, length // 4),),
+                                                                            generator=g).tolist())
+            turn = 0
+            while (left := length - len(e)) > 0:
+                size = min(left, OBSERVED_TOKENS if turn % 2 else SAMPLED_TOKENS)
+                ids = torch.randint(3, vocab, (size,), generator=g).tolist()
+                if turn % 2:
+                    e.add_context(ids)
+                else:
+                    e.add_sampled(ids, None)
+                turn += 1
+            e.finish("complete", j / (n - 1))
+            episodes.append(e)
+    return episodes
+
+
+class _NoEnv:
+    """The env the trainer is built with; its rollouts are replaced by the synthetic episodes."""
+
+    def reset(self, *, seed=None, options=None):
+        return [{"role": "user", "content": "-"}], {}
+
+    def step(self, action):
+        return [], 0.0, True, False, {}
+
+
+def run_grpo_point(point: Point, seed: int, steps: int) -> Point:
+    """One MultiTurnGRPOTrainer step (after a warm-up step on CUDA) on synthetic episodes; peak memory of the step."""
+    import tempfile
+
+    import torch
+    from datasets import Dataset
+    from transformers import AutoModelForCausalLM, TrainerCallback
+
+    import modeling_sinkmoe  # noqa: F401
+    from modeling_sinkmoe.tiny import build_tokenizer
+    from trainer import MultiTurnGRPOConfig, MultiTurnGRPOTrainer
+
+    groups = parse_episodes(point.episodes)
+    tokenizer = build_tokenizer()
+    episodes = synthetic_episodes(groups, len(tokenizer), seed)
+    cuda, warmup = point.device == "cuda", int(point.device == "cuda")
+    memory, tmp = _Memory(point.device), tempfile.mkdtemp(prefix="grpo-bench-")
+    torch.manual_seed(seed)
+    kwargs = {"experts_implementation": point.experts} if point.experts else {}
+    dtype = torch.bfloat16 if cuda else torch.float32
+    AutoModelForCausalLM.from_config(PRESETS[point.preset](), dtype=dtype, **kwargs).save_pretrained(f"{tmp}/model")
+    model = AutoModelForCausalLM.from_pretrained(f"{tmp}/model", attn_implementation=point.backend, dtype=dtype,
+                                                 **kwargs)  # from a path, so TRL can build the reference model
+    args = MultiTurnGRPOConfig(
+        output_dir=f"{tmp}/out", per_device_train_batch_size=len(episodes), num_generations=groups[0][1],
+        max_steps=warmup + steps, max_new_tokens_per_turn=SAMPLED_TOKENS, max_episode_tokens=max(max(
+            length for length, _ in groups) + 1, SAMPLED_TOKENS + 1), learning_rate=1e-6, beta=point.beta,
+        activation_checkpointing=point.checkpointing, pack_updates=point.packing == "packed", use_cpu=not cuda,
+        bf16=cuda, report_to=[], save_strategy="no", logging_steps=1, log_episodes_steps=0, disable_tqdm=True,
+        seed=seed, shuffle_dataset=False,
+    )
+    trainer = MultiTurnGRPOTrainer(model, args, env_factory=_NoEnv, processing_class=tokenizer,
+                                   train_dataset=Dataset.from_dict({"task_id": [str(i) for i in range(len(groups))]}))
+    trainer.rollout_worker.run = lambda rows: episodes
+    measured = {}
+
+    class Measure(TrainerCallback):
+        def on_step_begin(self, args, state, control, **kw):
+            if state.global_step == warmup:
+                measured["baseline"] = memory.start()
+
+    trainer.add_callback(Measure())
+    trainer.train()
+    update_s = [e["time/update_s"] for e in trainer.state.log_history if "time/update_s" in e][warmup:]
+    packer = trainer.update_packer
+    return dataclasses.replace(
+        point,
+        peak_gb=round(memory.peak(), 3), baseline_gb=round(measured["baseline"], 3),
+        step_s=round(statistics.median(update_s), 3), tokens=sum(len(e) for e in episodes),
+        padded_tokens=len(episodes) * (max(len(e.prompt_ids) for e in episodes) +
+                                       max(len(e.completion_ids) for e in episodes)),
+        rows=len(packer.last_rows) if packer is not None and packer.last_rows else None,
+        tokens_per_s=round(sum(len(e) for e in episodes) / statistics.median(update_s), 1),
+        load_avg=round(os.getloadavg()[0], 2),
+    )
+
+
 def spawn_point(point: Point, seed: int, steps: int, timeout: float) -> Point:
     """Run `point` in a fresh interpreter, so peaks don't leak between points and an OOM kills only that point."""
     cmd = [sys.executable, __file__, "--worker", json.dumps(dataclasses.asdict(point)), "--seed", str(seed),
@@ -221,7 +347,14 @@ def unsupported(preset: str, backend: str) -> str | None:
 
 
 def markdown(points: list[Point]) -> str:
-    """Length x backend peak memory, the shape of the paper's table, with sink_flex's saving against eager."""
+    """Length x backend peak memory, the shape of the paper's table, with sink_flex's saving against eager; GRPO
+    points get their own tables (:func:`markdown_grpo`)."""
+    grpo = [p for p in points if p.mode == "grpo"]
+    points = [p for p in points if p.mode != "grpo"]
+    return "\n\n".join(t for t in (markdown_steps(points), markdown_grpo(grpo)) if t)
+
+
+def markdown_steps(points: list[Point]) -> str:
     backends = list(dict.fromkeys(p.backend for p in points))
     lines = []
     for preset, device, checkpointing in dict.fromkeys((p.preset, p.device, p.checkpointing) for p in points):
@@ -242,6 +375,39 @@ def markdown(points: list[Point]) -> str:
     return "\n".join(lines).strip()
 
 
+def markdown_grpo(points: list[Point]) -> str:
+    """Batch x (backend, padded / packed) peak memory and update time of one GRPO step, with packed / padded."""
+    lines = []
+    for preset, device, checkpointing, beta in dict.fromkeys((p.preset, p.device, p.checkpointing, p.beta)
+                                                             for p in points):
+        group = [p for p in points if (p.preset, p.device, p.checkpointing, p.beta) == (preset, device,
+                                                                                          checkpointing, beta)]
+        by = {(p.episodes, p.backend, p.packing): p for p in group}
+        backends = list(dict.fromkeys(p.backend for p in group))
+        packings = [k for k in PACKINGS if any(p.packing == k for p in group)]
+        ratio = packings == list(PACKINGS)
+        lines += [f"\n**{preset}** on {device}, one MultiTurnGRPOTrainer step"
+                  f"{', activation checkpointing' if checkpointing else ''}{f', beta {beta}' if beta else ''}: "
+                  "peak memory GB / update s", ""]
+        header = [f"{b} {k}" for b in backends for k in packings] + [f"{b} packed/padded" for b in backends if ratio]
+        lines.append("| episodes | tokens (padded layout) | " + " | ".join(header) + " |")
+        lines.append("|---" * (len(header) + 2) + "|")
+        for episodes in dict.fromkeys(p.episodes for p in group):
+            some = next(p for p in group if p.episodes == episodes)
+            layout = f"{some.tokens} ({some.padded_tokens})" if some.tokens else "-"
+            cells = [_cell(by.get((episodes, b, k))) for b in backends for k in packings]
+            cells += [_ratio(by.get((episodes, b, "padded")), by.get((episodes, b, "packed")))
+                      for b in backends if ratio]
+            lines.append(f"| {episodes.replace('+', ' + ')} | {layout} | " + " | ".join(cells) + " |")
+    return "\n".join(lines).strip()
+
+
+def _ratio(padded: Point | None, packed: Point | None) -> str:
+    if not (padded and packed and padded.status == packed.status == "ok" and padded.peak_gb and padded.step_s):
+        return "-"
+    return f"{packed.peak_gb / padded.peak_gb:.2f} / {packed.step_s / padded.step_s:.2f}"
+
+
 def _cell(p: Point | None) -> str:
     if p is None:
         return "-"
@@ -257,11 +423,13 @@ def plot(points: list[Point], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
-    for key in dict.fromkeys((p.preset, p.backend, p.checkpointing) for p in points):
-        ok = sorted((p.length * p.batch, p.peak_gb) for p in points
-                    if (p.preset, p.backend, p.checkpointing) == key and p.status == "ok")
+    for key in dict.fromkeys((p.preset, p.backend, p.checkpointing, p.mode, p.packing) for p in points):
+        ok = sorted((p.tokens or p.length * p.batch, p.peak_gb) for p in points
+                    if (p.preset, p.backend, p.checkpointing, p.mode, p.packing) == key and p.status == "ok")
         if ok:
-            ax.plot(*zip(*ok, strict=True), marker="o", label=f"{key[0]} {key[1]}" + (" +ckpt" if key[2] else ""))
+            label = f"{key[0]} {key[1]}" + (" +ckpt" if key[2] else "")
+            label += f" GRPO {key[4]}" if key[3] == "grpo" else ""
+            ax.plot(*zip(*ok, strict=True), marker="o", label=label)
     ax.set(xscale="log", yscale="log", xlabel="tokens per step", ylabel="peak memory (GB)")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8, loc="lower right")
@@ -282,6 +450,8 @@ def plan(args) -> list[Point]:
 
         if not torch.cuda.is_available():
             raise SystemExit("error: --device cuda but no CUDA GPU is visible")
+    if args.mode == "grpo":
+        return plan_grpo(args)
     points = []
     for preset in args.presets:
         limit = PRESETS[preset]().max_position_embeddings
@@ -289,8 +459,31 @@ def plan(args) -> list[Point]:
             raise SystemExit(f"error: {preset} reaches {limit} positions; --lengths asks for {max(args.lengths)}")
         for backend in args.backends:
             for length in args.lengths:
-                points.append(Point(preset, backend, length, args.batch, args.device, args.gradient_checkpointing,
+                points.append(Point(preset, backend, length, args.batch, args.device, bool(args.gradient_checkpointing),
                                     args.experts, status=unsupported(preset, backend) or "ok"))
+    return points
+
+
+def plan_grpo(args) -> list[Point]:
+    """GRPO points: --episodes (default: an episode pair per --lengths value) x backends x --packing."""
+    specs = args.episodes or [f"{n}x2" for n in args.lengths]
+    unknown = [k for k in args.packing if k not in PACKINGS]
+    if unknown:
+        raise SystemExit(f"error: unknown --packing {unknown}; choose from {PACKINGS}")
+    checkpointing = True if args.gradient_checkpointing is None else args.gradient_checkpointing
+    points = []
+    for preset in args.presets:
+        limit = PRESETS[preset]().max_position_embeddings
+        for spec in specs:
+            groups = parse_episodes(spec)
+            if max(n for n, _ in groups) > limit:
+                raise SystemExit(f"error: {preset} reaches {limit} positions; --episodes {spec} asks for more")
+            for backend in args.backends:
+                for packing in args.packing:
+                    points.append(Point(preset, backend, max(n for n, _ in groups), sum(k for _, k in groups),
+                                        args.device, checkpointing, args.experts, mode="grpo", episodes=spec,
+                                        packing=packing, beta=args.beta,
+                                        status=unsupported(preset, backend) or "ok"))
     return points
 
 
@@ -304,7 +497,15 @@ def main(argv: list[str] | None = None) -> list[Point]:
     parser.add_argument("--experts", default=None, help="experts implementation: eager, batched_mm, grouped_mm")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--steps", type=int, default=1, help="training steps per point; the median is reported")
-    parser.add_argument("--gradient-checkpointing", action="store_true", help="checkpoint the decoder layers")
+    parser.add_argument("--gradient-checkpointing", action=argparse.BooleanOptionalAction, default=None,
+                        help="checkpoint the decoder layers (default: off for --mode step, on for --mode grpo, the "
+                        "trainer's default)")
+    parser.add_argument("--mode", choices=["step", "grpo"], default="step",
+                        help="step: forward + backward with labels; grpo: one MultiTurnGRPOTrainer step")
+    parser.add_argument("--episodes", nargs="+", default=None,
+                        help="grpo: batches LENxN[+LENxN...] (default: LENx2 for each --lengths value)")
+    parser.add_argument("--packing", nargs="+", default=list(PACKINGS), help=f"grpo: any of {PACKINGS}")
+    parser.add_argument("--beta", type=float, default=0.0, help="grpo: KL coefficient (> 0: reference model pass)")
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per point")
     parser.add_argument("--numerics", action="store_true", help="also run recipes/bench_numerics.py at --lengths")
     parser.add_argument("--out", type=Path, default=Path("outputs/memory_benchmark"))

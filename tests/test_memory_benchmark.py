@@ -47,3 +47,47 @@ def test_points_run_in_subprocesses_and_a_crash_is_reported(tmp_path):
     table = (tmp_path / "memory_benchmark.md").read_text()
     assert "| tokens | eager | flex_attention | sink_flex | sink_flex saving vs eager |" in table
     assert (tmp_path / "memory_benchmark.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["--episodes", "64x2+128"], "expected LENxN"),
+        (["--episodes", "64x2+128x3"], "every group needs the same N"),
+        (["--episodes", "64x1"], "expected LENxN"),
+        (["--packing", "zipped"], "unknown --packing"),
+        (["--presets", "qwen3-small", "--episodes", "262144x2"], "qwen3-small reaches 131072 positions"),
+    ],
+)
+def test_grpo_mode_bad_input_fails_before_anything_runs(argv, message, tmp_path):
+    with pytest.raises(SystemExit, match=message):
+        mb.main(["--mode", "grpo", *argv, "--out", str(tmp_path)])
+    assert not any(tmp_path.iterdir())
+
+
+def test_synthetic_episodes():
+    episodes = mb.synthetic_episodes([(100, 2), (700, 2)], 1024, seed=0)
+    assert [len(e) for e in episodes] == [100, 100, 700, 700]
+    assert [len(e.prompt_ids) for e in episodes] == [25, 25, 175, 175]
+    long = episodes[2]
+    assert long.turns == 3 and long.env_mask[:64] == [1] * 64 and long.env_mask[64:256] == [0] * 192
+    assert [e.reward for e in episodes] == [0.0, 1.0, 0.0, 1.0]
+
+
+def test_grpo_mode_runs_a_trainer_step_padded_and_packed(tmp_path):
+    points = mb.main(["--mode", "grpo", "--presets", "sinkmoe-small", "--backends", "sink_flex",
+                      "--episodes", "48x2+160x2", "--out", str(tmp_path)])
+    assert [(p.packing, p.status) for p in points] == [("padded", "ok"), ("packed", "ok")]
+    padded, packed = points
+    assert padded.tokens == packed.tokens == 2 * 48 + 2 * 160
+    assert padded.padded_tokens == 4 * (40 + 120)  # longest prompt + longest completion, per episode
+    assert padded.rows is None and packed.rows == 3  # 160 | 160 | 48 + 48
+    assert all(p.checkpointing and p.peak_gb > 0 and p.step_s > 0 for p in points)
+    rows = json.loads((tmp_path / "memory_benchmark.json").read_text())
+    assert [r["packing"] for r in rows] == ["padded", "packed"] and rows[0]["mode"] == "grpo"
+    table = (tmp_path / "memory_benchmark.md").read_text()
+    assert "one MultiTurnGRPOTrainer step, activation checkpointing" in table
+    header = "| episodes | tokens (padded layout) | sink_flex padded | sink_flex packed | sink_flex packed/padded |"
+    assert header in table
+    assert "| 48x2 + 160x2 | 416 (640) |" in table
+    assert (tmp_path / "memory_benchmark.png").read_bytes()[:4] == b"\x89PNG"
