@@ -1,7 +1,7 @@
 """Rollout speed with and without KV-cache reuse on retail-length episodes: wall time, tokens the model read, tokens/s.
 
     python recipes/rollout_benchmark.py                                    # tiny SinkMoe, sink_flex, 4 tasks x 2
-    python recipes/rollout_benchmark.py --model_name_or_path PATH --attn_implementation sdpa --task_ids 0 11
+    python recipes/rollout_benchmark.py --model_name_or_path smollm2 --task_ids 66 --reply_tokens 32   # ~14 min
 
 Episodes are scripted so that both modes do the same work: the observations (the ~7K-token reset prompt, tool
 results, user replies) are those of tau2's expert (`envs.OracleAgent` + the scripted user) recorded through our env
@@ -212,7 +212,7 @@ def main(argv: list[str] | None = None) -> dict:
                              "must be >= 1")
     attn = ru.check_attn_implementation(script.attn_implementation)
     task_ids = ru.resolve_task_ids("retail", "train", script.task_ids)
-    model_path = str(script.model_name_or_path or ru.default_tiny_checkpoint())
+    model_path = str(ru.resolve_model_path(script.model_name_or_path) or ru.default_tiny_checkpoint())
     tokenizer, eos_ids = ru.load_tokenizer(model_path)
     scripts = record_scripts(task_ids, tokenizer, eos_ids, script.max_turns)
     model, tokenizer, _ = ru.load_model(model_path, attn)
