@@ -1,15 +1,19 @@
 """Speed of ``Tau2Env`` with the oracle agent: ms per reset, per step, per grade, against tau2's stock grading.
 
-Usage: ``python -m envs.bench [--domain retail] [--split base] [--tasks N]``. "step" excludes the final step;
-"final step, cold" is the final step with its grade the first time this task and write sequence are graded
-(one full DB hash, then memoized); "grade, warm" grades the same trajectory again, as a GRPO group revisiting a
-task does; "tau2 stock grade" grades it with tau2's registered environment constructor (a DB load from disk
-per environment, two full DB hashes). Not a test; prints a table.
+Usage: ``python -m envs.bench [--domain retail] [--split base] [--tasks N] [--user JSON]``. ``--user`` picks the
+user simulator (``Tau2Env`` kwargs, e.g. ``{"user": "hf", "model": PATH, "style": "transcript", "max_replies": 10}``;
+default: the scripted one); the reward line says how many tasks the oracle solves against it and how episodes
+ended. "step" excludes the final step; "final step, cold" is the final step with its grade the first time this
+task and write sequence are graded (one full DB hash, then memoized); "grade, warm" grades the same trajectory
+again, as a GRPO group revisiting a task does; "tau2 stock grade" grades it with tau2's registered environment
+constructor (a DB load from disk per environment, two full DB hashes). Not a test; prints a table.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import json
 import statistics
 import time
 
@@ -20,10 +24,10 @@ from envs.tasks import load_tasks
 from envs.tau2_env import Tau2Env
 
 
-def run(domain: str, split: str, num_tasks: int | None) -> dict[str, list[float]]:
-    env = Tau2Env(domain=domain, split=split, max_turns=100)
+def run(domain: str, split: str, num_tasks: int | None, user: dict | None = None) -> dict[str, list[float]]:
+    env = Tau2Env(domain=domain, split=split, max_turns=100, **(user or {}))
     times: dict[str, list[float]] = {k: [] for k in ("reset", "step", "final step, cold", "grade, warm", "episode", "tau2 stock grade")}
-    rewards = []
+    rewards, reasons = [], collections.Counter()
     for task_id in load_tasks(domain, split)["task_id"][:num_tasks]:
         start = time.perf_counter()
         observation, info = env.reset(options={"task_id": task_id})
@@ -43,7 +47,10 @@ def run(domain: str, split: str, num_tasks: int | None) -> dict[str, list[float]
         evaluate_simulation(env.simulation, env.task, EvaluationType.ALL, solo_mode=False, domain=domain)
         times["tau2 stock grade"].append(time.perf_counter() - grade_start)
         rewards.append(reward)
-    print(f"{domain}/{split}: {len(rewards)} oracle episodes, {sum(r == 1.0 for r in rewards)} with reward 1.0")
+        reasons[info["termination_reason"]] += 1
+    ended = ", ".join(f"{n} {reason}" for reason, n in sorted(reasons.items()))
+    print(f"{domain}/{split}: {len(rewards)} oracle episodes, {sum(r == 1.0 for r in rewards)} with reward 1.0 "
+          f"(ended: {ended})")
     return times
 
 
@@ -52,8 +59,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--domain", default="retail")
     parser.add_argument("--split", default="base")
     parser.add_argument("--tasks", type=int, default=None, help="first N tasks of the split (default: all)")
+    parser.add_argument("--user", type=json.loads, default=None, help="user simulator kwargs of Tau2Env, as JSON")
     args = parser.parse_args(argv)
-    times = run(args.domain, args.split, args.tasks)
+    times = run(args.domain, args.split, args.tasks, args.user)
     print(f"{'':20}{'mean ms':>10}{'median ms':>11}{'p90 ms':>9}{'n':>6}")
     for name, values in times.items():
         ms = sorted(v * 1000 for v in values)

@@ -10,6 +10,7 @@ Endpoint failures raise ``UserSimulatorError``; this module never grades or touc
 from __future__ import annotations
 
 import re
+import threading
 import time
 from abc import ABC, abstractmethod
 from typing import Any
@@ -116,55 +117,129 @@ class ScriptedUser(UserSimulator):
 # --------------------------------------------------------------------------------------------------- hf
 
 
-class HFUser(UserSimulator):
-    """A local transformers causal LM playing the user with tau2's user guidelines and the task scenario.
+# A call in the transcript style: what a small model needs to see to answer as the customer, one line at a time.
+TRANSCRIPT_EXAMPLE = (
+    "Example call. Instructions for the customer: Your name is Tom Lee and your email is tom.lee@mail.com. "
+    "You want to return the lamp you bought.\n"
+    "Agent: Hi! How can I help you today?\n"
+    "Customer: Hi, I want to return a lamp I bought.\n"
+    "Agent: Can you tell me your email so I can find your account?\n"
+    "Customer: Sure, it's tom.lee@mail.com.\n"
+    "Agent: I will refund the lamp to your credit card. Do you confirm (yes/no)?\n"
+    "Customer: Yes.\n"
+    "Agent: Done, the return is processed. Is there anything else I can help you with?\n"
+    f"Customer: No, thanks. Bye! {STOP}\n\n"
+)
+HF_STYLES = ("chat", "transcript")
+_LOADED: dict[tuple, tuple[Any, Any]] = {}  # checkpoint -> (model, tokenizer), shared by every HFUser of a process
+_LOAD_LOCK = threading.Lock()
 
-    ``model`` is a checkpoint path or a loaded model (then pass ``tokenizer``). The dialogue is shown with
-    roles flipped (the agent speaks as ``user``), as tau2 does for its LLM user. Greedy unless ``temperature``.
+
+def scenario_text(task: Task) -> str:
+    """The task's scenario as one line of instructions to the customer (tau2's second-person wording)."""
+    instructions = task.user_scenario.instructions
+    if isinstance(instructions, StructuredUserInstructions):
+        parts = [instructions.known_info, instructions.reason_for_call, instructions.unknown_info,
+                 instructions.task_instructions]
+    else:
+        parts = [str(instructions)]
+    return " ".join(" ".join(str(p).split()) for p in parts if p)
+
+
+class HFUser(UserSimulator):
+    """A local transformers causal LM playing the user.
+
+    ``model`` is a checkpoint path (loaded once per process and shared by every HFUser of it) or a loaded model
+    (then pass ``tokenizer``). Greedy unless ``temperature``. Two prompt styles:
+
+    - ``"chat"`` (default): tau2's user guidelines and the task scenario as the system prompt, the dialogue with roles
+      flipped (the agent speaks as ``user``), as tau2 does for its LLM user. Fits instruct models that can follow it.
+    - ``"transcript"``: a call transcript that the model continues by one ``Customer:`` line (a worked example call,
+      then the scenario and the dialogue so far), with no chat template. A 135M instruct model (SmolLM2) given
+      tau2's chat prompt answers as a customer-service bot; continuing a transcript it answers as the customer.
+
+    With ``max_replies``, the user's ``max_replies``-th reply (its first message counts) ends with tau2's ``###STOP###``
+    unless it already holds a stop token: the user gives up, so every episode ends within that budget even when the
+    model never says the stop token itself.
     """
 
     def __init__(self, model: Any, tokenizer: Any = None, max_new_tokens: int = 128, temperature: float = 0.0,
-                 device: str | None = None, **model_kwargs: Any):
+                 device: str | None = None, style: str = "chat", max_replies: int | None = None, **model_kwargs: Any):
         import torch
-        from transformers import AutoModelForCausalLM, AutoTokenizer
 
+        if style not in HF_STYLES:
+            raise ValueError(f"Unknown HFUser style {style!r}; choose one of {', '.join(HF_STYLES)}.")
+        if max_replies is not None and max_replies < 1:
+            raise ValueError(f"max_replies must be >= 1, got {max_replies}")
         if isinstance(model, str):
-            tokenizer = tokenizer or AutoTokenizer.from_pretrained(model)
-            model = AutoModelForCausalLM.from_pretrained(model, **model_kwargs)
+            model, tokenizer = _load_shared(model, tokenizer, device, model_kwargs)
+        elif device:
+            model = model.to(device)
         if tokenizer is None:
             raise ValueError("HFUser needs a tokenizer when given a loaded model.")
-        self.model, self.tokenizer = model.to(device) if device else model, tokenizer
-        self.max_new_tokens, self.temperature = max_new_tokens, temperature
+        self.model, self.tokenizer = model, tokenizer
+        self.max_new_tokens, self.temperature, self.style = max_new_tokens, temperature, style
+        self.max_replies = max_replies
         self._torch = torch
         self.model.eval()
 
     def reset(self, task: Task, rng: np.random.Generator) -> str:
-        self._system = scenario_prompt(task)
+        self._system = scenario_prompt(task) if self.style == "chat" else scenario_text(task)
         self._seed = int(rng.integers(2**31))
+        self._turns = 0
         return super().reset(task, rng)
 
     def respond(self, dialogue: list[dict]) -> str:
+        self._turns += 1
+        input_ids = self._chat_ids(dialogue) if self.style == "chat" else self._transcript_ids(dialogue)
+        input_ids = input_ids.to(self.model.device)
+        sampling = {"do_sample": True, "temperature": self.temperature} if self.temperature > 0 else {"do_sample": False}
+        if self.style == "transcript":  # one line: the customer's turn ends at the line break
+            sampling.update(stop_strings=["\n"], tokenizer=self.tokenizer)
+        self._torch.manual_seed(self._seed + len(dialogue))
+        with self._torch.no_grad():
+            output = self.model.generate(input_ids, attention_mask=self._torch.ones_like(input_ids),
+                                         max_new_tokens=self.max_new_tokens, pad_token_id=self._pad_id(), **sampling)
+        reply = self.tokenizer.decode(output[0, input_ids.shape[1]:], skip_special_tokens=True).strip()
+        if self.style == "transcript":
+            reply = reply.split("\n")[0].strip()
+        if self.max_replies is not None and self._turns >= self.max_replies and not any(t in reply for t in STOP_TOKENS):
+            reply = f"{reply} I have to go now. {STOP}".strip()
+        # tau2 rejects an empty user message; a model that says nothing is read as a user who has nothing to add.
+        return reply or "..."
+
+    def _chat_ids(self, dialogue: list[dict]):
         flipped = [{"role": "user" if m["role"] == "assistant" else "assistant", "content": m["content"]} for m in dialogue]
         messages = [{"role": "system", "content": self._system}, *flipped]
         if getattr(self.tokenizer, "chat_template", None):
-            input_ids = self.tokenizer.apply_chat_template(messages, add_generation_prompt=True, return_tensors="pt",
-                                                           return_dict=True)["input_ids"]
-        else:
-            text = "\n".join(f"{m['role']}: {m['content']}" for m in messages) + "\nassistant:"
-            input_ids = self.tokenizer(text, return_tensors="pt")["input_ids"]
-        input_ids = input_ids.to(self.model.device)
-        sampling = {"do_sample": True, "temperature": self.temperature} if self.temperature > 0 else {"do_sample": False}
-        self._torch.manual_seed(self._seed + len(dialogue))
-        with self._torch.no_grad():
-            output = self.model.generate(input_ids, max_new_tokens=self.max_new_tokens,
-                                         pad_token_id=self._pad_id(), **sampling)
-        reply = self.tokenizer.decode(output[0, input_ids.shape[1]:], skip_special_tokens=True).strip()
-        # tau2 rejects an empty user message; a model that says nothing is read as a user who has nothing to add.
-        return reply or "..."
+            return self.tokenizer.apply_chat_template(messages, add_generation_prompt=True, return_tensors="pt",
+                                                      return_dict=True)["input_ids"]
+        text = "\n".join(f"{m['role']}: {m['content']}" for m in messages) + "\nassistant:"
+        return self.tokenizer(text, return_tensors="pt")["input_ids"]
+
+    def _transcript_ids(self, dialogue: list[dict]):
+        lines = [f"{'Agent' if m['role'] == 'assistant' else 'Customer'}: {' '.join(str(m['content']).split())}"
+                 for m in dialogue]
+        text = (f"{TRANSCRIPT_EXAMPLE}Next call. Instructions for the customer: {self._system}\n"
+                + "".join(f"{line}\n" for line in lines) + "Customer:")
+        return self.tokenizer(text, return_tensors="pt", add_special_tokens=False)["input_ids"]
 
     def _pad_id(self) -> int | None:
         pad = self.tokenizer.pad_token_id
         return pad if pad is not None else self.tokenizer.eos_token_id
+
+
+def _load_shared(path: str, tokenizer: Any, device: str | None, model_kwargs: dict) -> tuple[Any, Any]:
+    """One copy of a checkpoint per process: a pool of envs (one HFUser each) must not load it once per env."""
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+
+    key = (path, device, repr(sorted(model_kwargs.items())))
+    with _LOAD_LOCK:
+        if key not in _LOADED:
+            model = AutoModelForCausalLM.from_pretrained(path, **model_kwargs)
+            _LOADED[key] = (model.to(device) if device else model, AutoTokenizer.from_pretrained(path))
+        model, loaded_tokenizer = _LOADED[key]
+    return model, tokenizer or loaded_tokenizer
 
 
 # --------------------------------------------------------------------------------------------------- openai
