@@ -77,7 +77,7 @@ def evaluate(a: EvalArguments) -> dict:
     tasks = tasks.select(range(min(a.num_tasks or len(tasks), len(tasks))))
     with tempfile.TemporaryDirectory() as workdir:
         args = trainer_config(a, workdir)
-        env_factory = partial(gymnasium.make, args.env_id, **args.env_kwargs)
+        env_factory = partial(gymnasium.make, args.env_id, **ru.resolve_env_kwargs(args.env_kwargs))
         ru.probe_environment(env_factory, tasks[0])
         model, tokenizer, path = ru.load_model(a.model_name_or_path, attn)
         trainer = MultiTurnGRPOTrainer(model, args=args, env_factory=env_factory, train_dataset=tasks,

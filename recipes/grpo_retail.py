@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None, callbacks: tuple = ()) -> dict:
     ru.check_output_dir(args.output_dir, args.resume_from_checkpoint, script.overwrite_output_dir)
     resume = resume_point(args)
     train, evaluation = task_datasets(script)
-    env_factory = partial(gymnasium.make, args.env_id, **args.env_kwargs)
+    env_factory = partial(gymnasium.make, args.env_id, **ru.resolve_env_kwargs(args.env_kwargs))
     ru.probe_environment(env_factory, train[0])
     model_path = model_args.model_name_or_path or ru.default_warm_start_checkpoint()
     model, tokenizer, model_path = ru.load_model(model_path, attn, model_args.dtype)

@@ -62,7 +62,7 @@ def expert_dataset(script: WarmStartArguments, task_ids: list[str], tokenizer, e
     from trainer.rendering import ChatRenderer
 
     rows = [{"task_id": t} for t in task_ids for _ in range(script.episodes_per_task)]
-    env_factory = partial(gymnasium.make, script.env_id, **(script.env_kwargs or {}))
+    env_factory = partial(gymnasium.make, script.env_id, **ru.resolve_env_kwargs(script.env_kwargs))
     try:
         renderer = ChatRenderer(tokenizer, eos_ids)
     except ValueError as e:  # e.g. a template that is not prefix-preserving and has no training variant in TRL
