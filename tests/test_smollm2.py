@@ -11,6 +11,7 @@ import importlib.resources
 import importlib.util
 import json
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -331,3 +332,120 @@ def test_logits_loss_and_every_gradient_match_eager(smollm2_checkpoint, seq, lef
         for name, g in ref_grads.items():
             torch.testing.assert_close(grads[name], g, atol=1e-5, rtol=1e-4, msg=lambda m, i=impl, n=name: f"{i} {n}: {m}")
         del logits, grads
+
+
+# --------------------------------------------------------------------------------------------------- as the user
+
+# Lines in the agent's voice, as SmolLM2 writes them when it misreads its role (with tau2's chat prompt it opens with
+# "I'm a chatbot designed to help with customer service, and I'm happy to assist you ...").
+AGENT_VOICE = re.compile(r"\b(i am|i'm|as) (a|an|the|your) (ai|chatbot|bot|assistant|customer service|support|agent|"
+                         r"representative)|how (can|may) i (help|assist)|i'?m (here|happy) to (help|assist)|"
+                         r"<\|im_|^\s*(agent|customer|assistant|user)\s*:", re.I)
+USER_TASKS = ["113", "105", "88"]
+
+
+def _user_episode(env, agent, task_id):
+    """Run one episode; (user replies, reward, termination reason)."""
+    observation, info = env.reset(seed=0, options={"task_id": task_id})
+    replies, done = [observation[-1]["content"]], False
+    while not done:
+        observation, reward, terminated, truncated, info = env.step(agent.act(observation, info))
+        replies += [m["content"] for m in observation if m["role"] == "user"]
+        done = terminated or truncated
+    return replies, reward, info["termination_reason"]
+
+
+class _StallingAgent:
+    """Never finishes: only the user can end its episodes."""
+
+    def act(self, observation, info):
+        return {"role": "assistant", "content": "Let me check that for you. Is there anything else I can help with?"}
+
+
+def _check_in_role(replies):
+    for reply in replies:
+        assert reply.strip() and reply != "...", replies  # "..." is HFUser's stand-in for an empty generation
+        assert not AGENT_VOICE.search(reply), reply
+        assert "\n" not in reply, reply  # one turn, no transcript continued past it
+
+
+def test_hf_user_on_retail_stays_in_role_and_stops_within_budget(smollm2_checkpoint):
+    """SmolLM2 as tau2's user, run locally: against the oracle agent on three retail tasks (which it still solves),
+    and against an agent that never finishes, whose episode the user must end with ###STOP### within its budget."""
+    from envs import OracleAgent, Tau2Env
+    from envs.tasks import get_task
+    from envs.users import STOP
+
+    budget = 5
+    # the kwargs an env_kwargs JSON gives (max_turns is the env's agent budget, max_replies the user's)
+    env = Tau2Env(domain="retail", split="train", max_turns=12, user="hf", model=str(smollm2_checkpoint),
+                  style="transcript", max_replies=budget, max_new_tokens=48)
+    for task_id in USER_TASKS:
+        replies, reward, reason = _user_episode(env, OracleAgent(get_task("retail", task_id)), task_id)
+        _check_in_role(replies)
+        assert (reward, reason) == (1.0, "agent_stop"), replies
+    replies, reward, reason = _user_episode(env, _StallingAgent(), USER_TASKS[0])
+    _check_in_role([r.replace(STOP, "") for r in replies])
+    assert reason == "user_stop" and STOP in replies[-1] and len(replies) <= budget, replies
+
+
+def test_hf_users_of_one_checkpoint_share_one_model(smollm2_checkpoint):
+    """An env pool builds one HFUser per env; they must not load the checkpoint once each."""
+    from envs.users import HFUser
+
+    first, second = HFUser(str(smollm2_checkpoint)), HFUser(str(smollm2_checkpoint), style="transcript")
+    assert first.model is second.model and first.tokenizer is second.tokenizer
+    with pytest.raises(ValueError, match="Unknown HFUser style 'plain'"):
+        HFUser(str(smollm2_checkpoint), style="plain")
+
+
+# --------------------------------------------------------------------------------------------------- as the policy
+
+# The recipes on tau2's mock domain (780-token prompts, where retail's are 5.2K with this tokenizer), cut short.
+MOCK = ["--domain", "mock", "--env_id", "SinkFlex/Tau2Mock-v0", "--max_turns", "2", "--max_new_tokens_per_turn", "16",
+        "--use_cpu", "true"]
+
+
+def _grpo_argv(path, out):
+    import grpo_retail
+
+    lines = grpo_retail.DEFAULT_CONFIG.read_text().splitlines()
+    config = out.parent / "mock.yaml"
+    config.write_text("\n".join(line for line in lines if not line.startswith(("task_ids:", "eval_task_ids:"))) + "\n")
+    return ["--config", str(config), *MOCK, "--model_name_or_path", str(path), "--output_dir", str(out),
+            "--train_split", "base", "--eval_split", "base", "--num_train_tasks", "1", "--num_eval_tasks", "1",
+            "--num_generations", "2", "--per_device_train_batch_size", "2", "--num_generations_eval", "1",
+            "--per_device_eval_batch_size", "1", "--max_steps", "1", "--eval_steps", "1", "--save_steps", "1",
+            "--eval_on_start", "false", "--disable_tqdm", "true"]
+
+
+@pytest.mark.parametrize("lora", [pytest.param(False, marks=pytest.mark.slow), True], ids=["full", "lora"])
+def test_grpo_recipe_trains_smollm2(smollm2_checkpoint, tmp_path, lora):
+    """One GRPO step of grpo_retail.py from SmolLM2 (full fine-tuning: slow; LoRA on q/v), saved and reloadable."""
+    import grpo_retail
+
+    out = tmp_path / "run"
+    argv = _grpo_argv(smollm2_checkpoint, out)
+    if lora:
+        argv += ["--use_peft", "true", "--lora_r", "8", "--lora_target_modules", "q_proj", "v_proj"]
+    summary = grpo_retail.main(argv)
+    assert summary["steps"] == 1 and summary["attn_implementation"] == "sink_flex"
+    logged = [row for row in map(json.loads, (out / "metrics.jsonl").read_text().splitlines()) if "loss" in row]
+    assert logged and all(torch.isfinite(torch.tensor(row["loss"])) for row in logged)
+    if lora:
+        assert (out / "adapter_config.json").exists() and not (out / "model.safetensors").exists()
+    else:
+        reloaded = _load(out, "sink_flex")
+        assert reloaded.config.model_type == "llama" and sum(p.numel() for p in reloaded.parameters()) == 134_515_008
+
+
+def test_eval_recipe_with_smollm2(smollm2_checkpoint, tmp_path):
+    """eval_retail.py with SmolLM2 as the policy: pass^k bookkeeping over 2 tasks x 2 sampled trials."""
+    import eval_retail
+
+    res = eval_retail.main(["--model_name_or_path", str(smollm2_checkpoint), *MOCK, "--split", "base",
+                            "--num_tasks", "2", "--num_trials", "2", "--output_dir", str(tmp_path / "eval")])
+    assert res["tasks"] == 2 and all(row["trials"] == 2 for row in res["per_task"])
+    assert res["reward_mean@1"] == pytest.approx(res["trainer_logged_val_reward_mean@1"])
+    episodes = [e for e in res["episodes"] if e["mode"] == "eval"]
+    assert len(episodes) == 4 and all(e["agent_tokens"] > 0 for e in episodes)
