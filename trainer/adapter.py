@@ -70,7 +70,7 @@ class PackedForward:
         self.trainer, self.model, self.entropy, self.router_logits = trainer, model, entropy, router_logits
         unwrapped = trainer.accelerator.unwrap_model(model)
         self.causal_lm = unwrapped.get_base_model() if hasattr(unwrapped, "get_base_model") else unwrapped
-        self.key = id(self.causal_lm)
+        self.key, self.module = id(self.causal_lm), self.causal_lm
         self.config = self.causal_lm.config.get_text_config()
         self.attn_implementation = self.causal_lm.config._attn_implementation
         dtype = next(self.causal_lm.parameters()).dtype

@@ -20,16 +20,24 @@ the logprobs it has alone). Anything else keeps TRL's padded forward, with one l
 same number of forward calls (rows are topped up with 2-token dummy rows that score nothing), since FSDP/ZeRO-3
 forwards are collective and DDP broadcasts buffers in forward.
 
+On CPU the backward hands glibc's free heap pages back to the OS at each decoder layer of each row
+(`heap_released_in_backward`), without which a row's freed mid-size activations stay resident.
+
 This module plans rows and moves tensors; calling the model is `trainer.adapter.PackedForward`'s job.
 """
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import ctypes.util
+import functools
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
+from transformers.modeling_layers import GradientCheckpointingLayer
 from transformers.models.mixtral.modeling_mixtral import load_balancing_loss_func
 
 logger = logging.getLogger(__name__)
@@ -42,6 +50,46 @@ PACKED_ATTENTION = frozenset(
 )
 PROBE_TOKENS = 16  # per probe document
 PROBE_TOLERANCE = {True: 1e-4, False: 5e-2}  # max |logprob difference|, fp32 vs reduced precision
+
+
+@functools.cache
+def _malloc_trim():
+    libc = ctypes.util.find_library("c")
+    return getattr(ctypes.CDLL(libc), "malloc_trim", None) if libc else None
+
+
+def release_free_heap(*_) -> None:
+    """Hand the allocator's free heap pages back to the OS (glibc's `malloc_trim`; a no-op elsewhere). Takes and
+    ignores hook arguments."""
+    if (trim := _malloc_trim()) is not None:
+        trim(0)
+
+
+@contextlib.contextmanager
+def heap_released_in_backward(model: torch.nn.Module):
+    """While active, each decoder layer (transformers' `GradientCheckpointingLayer`) that runs with grad gets a hook
+    on its output that hands free heap pages back to the OS when the backward reaches the layer. For CPU rows.
+
+    Why: glibc raises its mmap threshold (up to 32 MiB) as large blocks are freed, so afterwards a row's mid-size
+    activations (8-16 MiB at 8-16K tokens) come from the heap, and the freed ones stay resident between the
+    long-lived ones (TRL's padded batch has fewer, larger, mmapped blocks). Measured back to back (gpt-oss-small,
+    one GRPO step of an 8K-token episode pair, activation checkpointing): peak RSS 1.21-1.22 GB / 18.8-19.4 s
+    without, 0.76-0.80 GB / 19.6-23.4 s with this; also releasing before each layer's forward: 0.66-0.69 GB /
+    22.2-22.6 s, not worth its time. TRL's padded step: 1.26 GB.
+    """
+
+    def on_output(module, args, output):
+        out = output[0] if isinstance(output, tuple) else output
+        if isinstance(out, torch.Tensor) and out.requires_grad:
+            out.register_hook(release_free_heap)
+
+    layers = [m for m in model.modules() if isinstance(m, GradientCheckpointingLayer)]
+    handles = [m.register_forward_hook(on_output) for m in layers]
+    try:
+        yield
+    finally:
+        for handle in handles:
+            handle.remove()
 
 
 def plan_rows(lengths: Sequence[int], budget: int) -> list[list[int]]:
@@ -141,14 +189,11 @@ class RowOutput:
     router_logits: tuple[torch.Tensor, ...] | None
 
 
-RowForward = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], RowOutput]
-
-
 class UpdatePacker:
     """Packs the logprob passes of a trainer; keeps its one-time decisions (probe results) and log lines.
 
     `forward` objects (see `trainer.adapter.PackedForward`) provide: `__call__(input_ids, position_ids, labels)
-    -> RowOutput`, `key` (one per model), `attn_implementation`, `fp32`, `config` (the text config), `entropy` /
+    -> RowOutput`, `key` (one per model), `module` (the causal LM), `attn_implementation`, `fp32`, `config` (the text config), `entropy` /
     `router_logits` (what TRL asked for) and `global_max(values)` (element-wise max over processes).
     """
 
@@ -188,8 +233,12 @@ class UpdatePacker:
         return self._run(forward, built, input_ids.shape[0], logits_to_keep)
 
     def _run(self, forward, rows: list[Row], batch_size: int, logits_to_keep: int):
-        outputs = [forward(row.input_ids, row.position_ids, row.labels) for row in rows]
+        cpu = rows[0].input_ids.device.type == "cpu"
+        with heap_released_in_backward(forward.module) if cpu else contextlib.nullcontext():
+            outputs = [forward(row.input_ids, row.position_ids, row.labels) for row in rows]
         logps = scatter(rows, [o.log_probs for o in outputs], batch_size, logits_to_keep)
+        if cpu and logps.requires_grad:
+            logps.register_hook(release_free_heap)  # runs when the backward reaches the rows
         entropies = None
         if forward.entropy:
             entropies = scatter(rows, [o.entropy for o in outputs], batch_size, logits_to_keep)
