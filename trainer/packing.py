@@ -193,8 +193,9 @@ class UpdatePacker:
     """Packs the logprob passes of a trainer; keeps its one-time decisions (probe results) and log lines.
 
     `forward` objects (see `trainer.adapter.PackedForward`) provide: `__call__(input_ids, position_ids, labels)
-    -> RowOutput`, `key` (one per model), `module` (the causal LM), `attn_implementation`, `fp32`, `config` (the text config), `entropy` /
-    `router_logits` (what TRL asked for) and `global_max(values)` (element-wise max over processes).
+    -> RowOutput`, `key` (one per model), `module` (the causal LM), `attn_implementation`, `fp32`, `config` (the
+    text config), `entropy` / `router_logits` (what TRL asked for) and `global_max(values)` (element-wise max over
+    processes).
     """
 
     def __init__(self, max_packed_tokens: int | None = None):
