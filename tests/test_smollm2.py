@@ -420,9 +420,10 @@ def _grpo_argv(path, out):
             "--eval_on_start", "false", "--disable_tqdm", "true"]
 
 
-@pytest.mark.parametrize("lora", [pytest.param(False, marks=pytest.mark.slow), True], ids=["full", "lora"])
+@pytest.mark.slow  # 26-44 s each; the default run keeps eval_retail's SmolLM2 test (the same load and rollouts)
+@pytest.mark.parametrize("lora", [False, True], ids=["full", "lora"])
 def test_grpo_recipe_trains_smollm2(smollm2_checkpoint, tmp_path, lora):
-    """One GRPO step of grpo_retail.py from SmolLM2 (full fine-tuning: slow; LoRA on q/v), saved and reloadable."""
+    """One GRPO step of grpo_retail.py from SmolLM2 (full fine-tuning, or LoRA on q/v), saved and reloadable."""
     import grpo_retail
 
     out = tmp_path / "run"
