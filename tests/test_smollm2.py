@@ -30,9 +30,12 @@ import convert_smollm2  # noqa: E402
 import recipe_utils as ru  # noqa: E402
 
 import modeling_sinkmoe  # noqa: E402, F401  (registers sink_flex)
+from modeling_sinkmoe.sink_flex import KERNEL_ENV  # noqa: E402
 from trainer.rendering import ChatRenderer  # noqa: E402
 
-BACKENDS = ("eager", "sdpa", "sink_flex")
+# label -> (attn_implementation, SINK_FLEX_KERNEL); eager first: the reference.
+VARIANTS = {"eager": ("eager", None), "sdpa": ("sdpa", None), "sink_flex": ("sink_flex", "auto"),
+            "sink_flex-blockwise": ("sink_flex", "blockwise")}
 LOGITS_ATOL = 2e-4
 TOOLS = [{"type": "function", "function": {
     "name": "find_user_id_by_email", "description": "Find a user id by email.",
@@ -267,27 +270,44 @@ def test_cached_getter_converts_once_and_resolves_the_alias(smollm2_checkpoint, 
 # --------------------------------------------------------------------------------------------------- equivalence
 
 
-def test_logits_match_eager_with_left_padding(smollm2_checkpoint):
+def _run_variants(monkeypatch, fn):
+    """`fn(attn_implementation)` for eager (the reference), sdpa and sink_flex under both CPU kernel choices: `auto`
+    (plain causal layers of a model without sinks go to fused SDPA) and `blockwise` (the exact blockwise kernel)."""
+    results = {}
+    for label, (impl, kernel) in VARIANTS.items():
+        if kernel is None:
+            monkeypatch.delenv(KERNEL_ENV, raising=False)
+        else:
+            monkeypatch.setenv(KERNEL_ENV, kernel)
+        results[label] = fn(impl)
+    monkeypatch.delenv(KERNEL_ENV, raising=False)
+    return results
+
+
+def test_logits_match_eager_with_left_padding(smollm2_checkpoint, monkeypatch):
     """No grad, 2 x 512 slots, row 1 left-padded by 150: sdpa and sink_flex logits equal eager's on every real token,
-    and the padded row equals the same tokens run alone (the padding is masked, not attended)."""
+    and sink_flex's padded row equals the same tokens run alone (the padding is masked, not attended)."""
     tok = AutoTokenizer.from_pretrained(smollm2_checkpoint)
     ids, attn, _ = _padded_batch(tok, 512, 150)
     valid = attn.bool()
-    logits = {}
-    with torch.no_grad():
-        for impl in BACKENDS:
-            model = _load(smollm2_checkpoint, impl)
-            logits[impl] = model(input_ids=ids, attention_mask=attn).logits
-            if impl == "sink_flex":
-                alone = model(input_ids=ids[1:, 150:]).logits[0]
-    ref = logits["eager"][valid]
+
+    def forward(impl):
+        model = _load(smollm2_checkpoint, impl)
+        with torch.no_grad():
+            padded = model(input_ids=ids, attention_mask=attn).logits
+            alone = model(input_ids=ids[1:, 150:]).logits[0] if impl == "sink_flex" else None
+        return padded, alone
+
+    out = _run_variants(monkeypatch, forward)
+    ref = out["eager"][0][valid]
     assert ref.abs().max() > 10  # real logits, large enough that a wrong mask would show
-    for impl in ("sdpa", "sink_flex"):
-        torch.testing.assert_close(logits[impl][valid], ref, atol=LOGITS_ATOL, rtol=0, msg=lambda m, i=impl: f"{i}: {m}")
-    torch.testing.assert_close(logits["sink_flex"][1, 150:], alone, atol=LOGITS_ATOL, rtol=0)
+    for label, (padded, alone) in out.items():
+        torch.testing.assert_close(padded[valid], ref, atol=LOGITS_ATOL, rtol=0, msg=lambda m, i=label: f"{i}: {m}")
+        if alone is not None:
+            torch.testing.assert_close(padded[1, 150:], alone, atol=LOGITS_ATOL, rtol=0)
 
 
-def test_greedy_generate_is_identical_across_backends(smollm2_checkpoint):
+def test_greedy_generate_is_identical_across_backends(smollm2_checkpoint, monkeypatch):
     """A left-padded batch of two chat prompts (different lengths), 24 greedy tokens with the KV cache."""
     tok = AutoTokenizer.from_pretrained(smollm2_checkpoint)
     prompts = [CONVERSATION, [{"role": "system", "content": "You are a helpful assistant."},
@@ -295,44 +315,49 @@ def test_greedy_generate_is_identical_across_backends(smollm2_checkpoint):
     inputs = tok.apply_chat_template(prompts, add_generation_prompt=True, return_tensors="pt", return_dict=True,
                                      padding=True)
     assert (inputs["attention_mask"][1] == 0).sum() > 10  # the second prompt is left-padded
-    outputs = {}
-    for impl in BACKENDS:
-        model = _load(smollm2_checkpoint, impl)
-        outputs[impl] = model.generate(**inputs, max_new_tokens=24, do_sample=False)
+    outputs = _run_variants(monkeypatch, lambda impl: _load(smollm2_checkpoint, impl).generate(
+        **inputs, max_new_tokens=24, do_sample=False))
     n = inputs["input_ids"].shape[1]
     assert all(len(set(row[n:].tolist())) > 3 for row in outputs["eager"])  # text, not one repeated token
-    for impl in ("sdpa", "sink_flex"):
-        assert torch.equal(outputs[impl], outputs["eager"]), (impl, tok.batch_decode(outputs[impl][:, n:]))
+    for label, out in outputs.items():
+        assert torch.equal(out, outputs["eager"]), (label, tok.batch_decode(out[:, n:]))
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seq,left_pad,checkpointing", [(1024, 300, False), (2048, 700, True)],
                          ids=["1024-tokens", "2048-tokens-checkpointed"])
-def test_logits_loss_and_every_gradient_match_eager(smollm2_checkpoint, seq, left_pad, checkpointing):
+def test_logits_loss_and_every_gradient_match_eager(smollm2_checkpoint, seq, left_pad, checkpointing, monkeypatch):
     """Forward + backward with labels on 2 x `seq` slots, row 1 left-padded. At 2048 every backend recomputes its
-    layers (non-reentrant activation checkpointing), else eager's S x S attention weights for 30 layers need ~18 GB."""
+    layers (non-reentrant activation checkpointing), else eager's S x S attention weights for 30 layers need ~18 GB.
+    Each variant is compared with eager as soon as it ran, so only two sets of gradients are held at a time."""
     tok = AutoTokenizer.from_pretrained(smollm2_checkpoint)
     ids, attn, labels = _padded_batch(tok, seq, left_pad)
     valid = attn.bool()
+    ref = {}
 
-    def step(impl):
+    def step_and_compare(impl):
         model = _load(smollm2_checkpoint, impl)
         if checkpointing:
             model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
             model.train()  # checkpointing is active in training mode; the config has no dropout
         out = model(input_ids=ids, attention_mask=attn, labels=labels)
         out.loss.backward()
-        return out.logits.detach()[valid], out.loss.detach(), {n: p.grad for n, p in model.named_parameters()}
+        logits, loss = out.logits.detach()[valid], out.loss.detach()
+        grads = {n: p.grad for n, p in model.named_parameters()}
+        if not ref:
+            assert len(grads) == 272 and all(g is not None for g in grads.values())
+            ref.update(logits=logits, loss=loss, grads=grads)
+            return None
+        label = f"{impl} ({os.environ[KERNEL_ENV]} kernel)" if KERNEL_ENV in os.environ else impl
+        torch.testing.assert_close(logits, ref["logits"], atol=LOGITS_ATOL, rtol=0, msg=lambda m: f"{label}: {m}")
+        torch.testing.assert_close(loss, ref["loss"], atol=1e-5, rtol=0)
+        for name, g in ref["grads"].items():
+            torch.testing.assert_close(grads[name], g, atol=1e-5, rtol=1e-4, msg=lambda m, n=name: f"{label} {n}: {m}")
+        print(f"{seq} tokens, {label} vs eager: logits {(logits - ref['logits']).abs().max():.2e}, loss "
+              f"{(loss - ref['loss']).abs():.2e}, gradients {max((grads[n] - g).abs().max() for n, g in ref['grads'].items()):.2e}")
+        return None
 
-    ref_logits, ref_loss, ref_grads = step("eager")
-    assert len(ref_grads) == 272 and all(g is not None for g in ref_grads.values())
-    for impl in ("sdpa", "sink_flex"):
-        logits, loss, grads = step(impl)
-        torch.testing.assert_close(logits, ref_logits, atol=LOGITS_ATOL, rtol=0, msg=lambda m, i=impl: f"{i}: {m}")
-        torch.testing.assert_close(loss, ref_loss, atol=1e-5, rtol=0)
-        for name, g in ref_grads.items():
-            torch.testing.assert_close(grads[name], g, atol=1e-5, rtol=1e-4, msg=lambda m, i=impl, n=name: f"{i} {n}: {m}")
-        del logits, grads
+    _run_variants(monkeypatch, step_and_compare)
 
 
 # --------------------------------------------------------------------------------------------------- as the user
