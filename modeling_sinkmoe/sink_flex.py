@@ -5,9 +5,7 @@ eager attention with a zero-value sink logit ``s_h`` per head: ``O = sigmoid(lse
 fp32 log-sum-exp of the visible scores, mask = causal AND (sliding window OR key < p) AND padding (p is
 ``config.visible_prefix_length``, 0 for models without it). Models without sinks (``s_aux=None``) get plain attention;
 when their mask is plain causal over each row's contiguous real tokens (Llama, Qwen3 training and prefill), that is
-PyTorch's fused SDPA (:func:`_sdpa_causal`: the kernel the ``sdpa`` backend runs, memory linear in S). On CPU in
-fp32 such full causal layers of models *with* sinks run on SDPA too, the sink as an extra key
-(:func:`_sdpa_with_sink_key`). Both only when the kernel choice is ``auto``.
+PyTorch's fused SDPA (:func:`_sdpa_causal`: the kernel the ``sdpa`` backend runs, memory linear in S).
 
 Kernels (see :func:`_select_kernel`): ``flex`` = compiled FlexAttention (:mod:`.flex_cuda`: one compiled region
 with dynamic lengths, the mask as data, cached block tables, the sink as an extra key so the output is rounded
@@ -84,15 +82,12 @@ def _flex(query, key, value, mask, scale, sinks):
     return flex_cuda.flex_sink_attention(*detached, inputs, scale, None if sinks is None else sinks.detach())
 
 
-def _kernel_choice(module: torch.nn.Module) -> str:
-    return os.environ.get(KERNEL_ENV) or getattr(getattr(module, "config", None), "sink_flex_kernel", None) or "auto"
-
-
 def _select_kernel(module: torch.nn.Module, query: torch.Tensor, needs_grad: bool) -> str:
     device = query.device.type
     if device not in SUPPORTED_DEVICES:
         raise ValueError(f"sink_flex: unsupported device {query.device} (supported: {', '.join(SUPPORTED_DEVICES)})")
-    choice = _kernel_choice(module)
+    config = getattr(module, "config", None)
+    choice = os.environ.get(KERNEL_ENV) or getattr(config, "sink_flex_kernel", None) or "auto"
     if choice not in KERNELS:
         raise ValueError(
             f"sink_flex: unknown kernel {choice!r} from {KERNEL_ENV} / config.sink_flex_kernel, use {KERNELS}"
@@ -123,12 +118,6 @@ def _as_mask(attention_mask, module, query, key, sliding_window) -> SinkFlexMask
     )
 
 
-def _sink_key_on_sdpa(query, key, value, kernel: str) -> bool:
-    """Sinks go to SDPA as an extra key only where the blockwise kernel would run them in fp32 anyway (CPU)."""
-    fp32 = all(t.dtype == torch.float32 for t in (query, key, value))
-    return kernel == "blockwise" and query.device.type == "cpu" and fp32 and not torch.is_autocast_enabled("cpu")
-
-
 def _plain_causal_rows(mask, query, key) -> list[tuple[int, int]] | None:
     """Each row's ``[start, end)`` of real tokens when the mask is plain causal attention over them, else None.
 
@@ -153,56 +142,23 @@ def _plain_causal_rows(mask, query, key) -> list[tuple[int, int]] | None:
     return mask.cache["causal_rows"]
 
 
-def _sdpa_causal(query, key, value, rows, scale, sinks=None) -> torch.Tensor:
-    """Plain causal attention on PyTorch's fused SDPA (flash on CPU and CUDA; memory linear in S), per row's real span.
+def _sdpa_causal(query, key, value, rows, scale) -> torch.Tensor:
+    """No sinks, plain causal: PyTorch's fused SDPA (flash on CPU and CUDA; memory linear in S), per row's real span.
 
-    Without sinks it is the kernel transformers' ``sdpa`` backend runs; padded batches run one call per row over its
-    real tokens instead of materializing a [B, 1, S, S] mask. With sinks see :func:`_sdpa_with_sink_key`.
+    Exact, and the same kernel transformers' ``sdpa`` backend runs for unpadded batches; padded batches run one
+    call per row over its real tokens instead of materializing a [B, 1, S, S] mask.
     """
+    sdpa = torch.nn.functional.scaled_dot_product_attention
+    gqa = query.shape[1] != key.shape[1]
     if all(r == (0, key.shape[2]) for r in rows):
-        return _sdpa_span(query, key, value, scale, sinks)
+        return sdpa(query, key, value, is_causal=True, scale=scale, enable_gqa=gqa)
     out = query.new_zeros(*query.shape[:3], value.shape[-1])
     for b, (start, end) in enumerate(rows):
         if end > start:
             span = slice(start, end)
-            out[b, :, span] = _sdpa_span(query[b : b + 1, :, span], key[b : b + 1, :, span],
-                                         value[b : b + 1, :, span], scale, sinks)[0]
+            out[b, :, span] = sdpa(query[b : b + 1, :, span], key[b : b + 1, :, span], value[b : b + 1, :, span],
+                                   is_causal=True, scale=scale, enable_gqa=gqa)[0]
     return out
-
-
-def _sdpa_span(query, key, value, scale, sinks):
-    if sinks is not None:
-        return _sdpa_with_sink_key(query, key, value, scale, sinks)
-    gqa = query.shape[1] != key.shape[1]
-    return torch.nn.functional.scaled_dot_product_attention(query, key, value, is_causal=True, scale=scale,
-                                                            enable_gqa=gqa)
-
-
-SINK_COLUMNS = 8  # q/k width grows by this much (a multiple of 8 keeps the CPU flash kernel on its fast path)
-
-
-def _sdpa_with_sink_key(query, key, value, scale, sinks):
-    """The sink as one extra zero-value key in front of the first, so SDPA's own softmax includes it (exact).
-
-    Its score must be s_h for every query: q gets an extra column s_h / scale, keys an extra column that is 1 on the
-    sink key and 0 on the real ones. A dummy query in front keeps ``is_causal``'s top-left alignment lining up each
-    query with the sink and its own causal keys; v is zero-padded to q/k's width (flash needs one head dim). Used
-    where the blockwise kernel would run (CPU, fp32): measured 1.4x faster at head_dim 64
-    (``recipes/attention_speed.py``).
-    """
-    b, h, s, d = query.shape
-    dv = value.shape[-1]
-    width = max(d + SINK_COLUMNS, dv)
-    pad = torch.nn.functional.pad
-    onehot = query.new_zeros(width)
-    onehot[d] = 1.0
-    q = pad(query, (0, width - d, 1, 0)) + (sinks.to(query.dtype) / scale).view(1, h, 1, 1) * onehot
-    sink_key = onehot.expand(b, key.shape[1], 1, width)
-    k = torch.cat([sink_key, pad(key, (0, width - d))], dim=2)
-    v = pad(value, (0, width - dv, 1, 0))
-    out = torch.nn.functional.scaled_dot_product_attention(q, k, v, is_causal=True, scale=scale,
-                                                           enable_gqa=h != key.shape[1])
-    return out[:, :, 1:, :dv]
 
 
 def sink_flex_attention_forward(
@@ -237,9 +193,8 @@ def sink_flex_attention_forward(
     needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (query, key, value, s_aux))
     kernel = _select_kernel(module, query, needs_grad)
 
-    fused = _kernel_choice(module) == "auto" and (s_aux is None or _sink_key_on_sdpa(query, key, value, kernel))
-    if fused and (rows := _plain_causal_rows(mask, query, key)) is not None:
-        return _sdpa_causal(query, key, value, rows, scale, s_aux).transpose(1, 2).contiguous(), None
+    if s_aux is None and (rows := _plain_causal_rows(mask, query, key)) is not None:
+        return _sdpa_causal(query, key, value, rows, scale).transpose(1, 2).contiguous(), None
     if kernel == "flex" and not isinstance(mask, torch.Tensor):
         out = _flex(query, key, value, mask, scale, s_aux)
     else:

@@ -4,8 +4,7 @@
 
 One forward + backward of the attention function alone (q/k/v require grad, the loss is sum(out^2)) per point, best
 of `--repeats`, fp32. SDPA has no sink term, so its time is the floor a sink kernel is measured against: the table's
-ratio is sink_flex-with-sinks time over SDPA time. On CPU sink_flex runs such full causal layers on SDPA with the
-sink as an extra key; the last column forces its blockwise kernel (what sliding layers and other masks run). Sliding layers (`--window`) have no fused SDPA path (a dense mask
+ratio is sink_flex-with-sinks time over SDPA time. Sliding layers (`--window`) have no fused SDPA path (a dense mask
 would be S x S), so only full causal attention is timed here. Not a test: run it on an otherwise idle machine.
 """
 
@@ -13,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 
 import torch
@@ -46,15 +44,8 @@ def point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: int, s
     def sdpa():
         F.scaled_dot_product_attention(q, k, v, is_causal=True, scale=scale, enable_gqa=heads != kv_heads).square().sum().backward()
 
-    def blockwise_sinks():
-        os.environ[sink_flex.KERNEL_ENV] = "blockwise"
-        try:
-            ours(sinks)
-        finally:
-            del os.environ[sink_flex.KERNEL_ENV]
-
     times = {"sdpa": _time(sdpa, repeats), "sink_flex_no_sinks": _time(lambda: ours(None), repeats),
-             "sink_flex_sinks": _time(lambda: ours(sinks), repeats), "blockwise_sinks": _time(blockwise_sinks, repeats)}
+             "sink_flex_sinks": _time(lambda: ours(sinks), repeats)}
     return {"length": length, **{k: round(t, 4) for k, t in times.items()},
             "sinks_over_sdpa": round(times["sink_flex_sinks"] / times["sdpa"], 2),
             "no_sinks_over_sdpa": round(times["sink_flex_no_sinks"] / times["sdpa"], 2)}
@@ -73,11 +64,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
     rows = [point(n, args.heads, args.kv_heads, args.head_dim, args.repeats) for n in args.lengths]
     print(f"heads {args.heads} / kv {args.kv_heads}, head_dim {args.head_dim}, fp32, {torch.get_num_threads()} threads;"
           f" fwd+bwd seconds (best of {args.repeats})")
-    print("| tokens | sdpa (no sinks) | sink_flex, no sinks | sink_flex, sinks | sinks / sdpa | blockwise kernel, sinks |")
-    print("|---|---:|---:|---:|---:|---:|")
+    print("| tokens | sdpa (no sinks) | sink_flex, no sinks | sink_flex, sinks | sinks / sdpa |")
+    print("|---|---:|---:|---:|---:|")
     for r in rows:
         print(f"| {r['length']} | {r['sdpa']:.3f} | {r['sink_flex_no_sinks']:.3f} | {r['sink_flex_sinks']:.3f} | "
-              f"{r['sinks_over_sdpa']:.2f}x | {r['blockwise_sinks']:.3f} |")
+              f"{r['sinks_over_sdpa']:.2f}x |")
     print(json.dumps(rows))
     return rows
 

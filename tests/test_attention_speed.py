@@ -13,8 +13,7 @@ import attention_speed  # noqa: E402
 def test_reports_every_kernel_and_the_ratios(capsys):
     (row,) = attention_speed.main(["--lengths", "64", "--heads", "4", "--kv-heads", "2", "--head-dim", "8",
                                    "--repeats", "1"])
-    assert row["length"] == 64 and all(row[k] > 0 for k in ("sdpa", "sink_flex_no_sinks", "sink_flex_sinks",
-                                                                      "blockwise_sinks"))
+    assert row["length"] == 64 and all(row[k] > 0 for k in ("sdpa", "sink_flex_no_sinks", "sink_flex_sinks"))
     assert row["sinks_over_sdpa"] == pytest.approx(row["sink_flex_sinks"] / row["sdpa"], rel=0.05, abs=0.01)
     assert "| 64 |" in capsys.readouterr().out
 

@@ -117,12 +117,10 @@ PADDINGS = {"none": [], "left": [(1, 0, 5)], "right": [(0, 30, 37)], "both_and_e
 
 
 @pytest.mark.parametrize("padding", PADDINGS)
-@pytest.mark.parametrize("arch", ["qwen3", "gpt_oss"])
-def test_plain_causal_layers_run_on_fused_sdpa(arch, padding, monkeypatch):
-    """Causal attention over each row's contiguous real tokens: PyTorch's fused SDPA runs (per row when padded)
-    instead of the blockwise kernel, with gpt-oss's sinks as an extra key on its full layers (its sliding layers stay
-    blockwise); still equal to eager on every real token, loss and gradient (sinks included). A hole in a row's real
-    tokens is not plain causal: blockwise runs."""
+def test_models_without_sinks_hand_plain_causal_masks_to_fused_sdpa(padding, monkeypatch):
+    """No sinks and causal attention over each row's contiguous real tokens: PyTorch's fused SDPA runs (per row when
+    padded) instead of the blockwise kernel, still equal to eager on every real token, loss and gradient. A hole in a
+    row's real tokens is not plain causal: blockwise runs."""
     from modeling_sinkmoe import sink_flex
 
     used = {"sdpa": 0, "blockwise": 0}
@@ -136,7 +134,7 @@ def test_plain_causal_layers_run_on_fused_sdpa(arch, padding, monkeypatch):
     monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention",
                         counting("sdpa", torch.nn.functional.scaled_dot_product_attention))
     monkeypatch.setattr(sink_flex, "blockwise_attention", counting("blockwise", sink_flex.blockwise_attention))
-    eager, ours = _pair(arch)
+    eager, ours = _pair("qwen3")
     ids = torch.randint(0, 128, (2, 37), generator=torch.Generator().manual_seed(3))
     attn = torch.ones_like(ids)
     for row, start, end in PADDINGS[padding]:
@@ -151,14 +149,11 @@ def test_plain_causal_layers_run_on_fused_sdpa(arch, padding, monkeypatch):
     for (name, p), q in zip(eager.named_parameters(), ours.parameters(), strict=True):
         torch.testing.assert_close(q.grad, p.grad, atol=1e-5, rtol=0, msg=lambda m, n=name: f"{n}: {m}")
     layers = ours.config.num_hidden_layers
-    sliding = sum(t == "sliding_attention" for t in getattr(ours.config, "layer_types", None) or [])
     if padding == "hole":
         assert used == {"sdpa": 0, "blockwise": layers}
     else:
         rows_per_call = 1 if padding == "none" else 2 - (padding == "both_and_empty")  # an empty row is skipped
-        assert used == {"sdpa": (layers - sliding) * rows_per_call, "blockwise": sliding}
-    if arch == "gpt_oss":
-        assert ours.model.layers[1].self_attn.sinks.grad.abs().max() > 1e-4  # the full layer's sinks learn
+        assert used == {"sdpa": layers * rows_per_call, "blockwise": 0}
 
 
 def _fp64_reference_error(eager_bf16, ours_bf16, ids, attn):
