@@ -5,7 +5,8 @@ eager attention with a zero-value sink logit ``s_h`` per head: ``O = sigmoid(lse
 fp32 log-sum-exp of the visible scores, mask = causal AND (sliding window OR key < p) AND padding (p is
 ``config.visible_prefix_length``, 0 for models without it). Models without sinks (``s_aux=None``) get plain attention;
 when their mask is plain causal over each row's contiguous real tokens (Llama, Qwen3 training and prefill), that is
-PyTorch's fused SDPA (:func:`_sdpa_causal`: the kernel the ``sdpa`` backend runs, memory linear in S).
+PyTorch's fused SDPA (:func:`_sdpa_causal`: the kernel the ``sdpa`` backend runs, memory linear in S), when the
+kernel choice is ``auto``.
 
 Kernels (see :func:`_select_kernel`): ``flex`` = compiled FlexAttention (:mod:`.flex_cuda`: one compiled region
 with dynamic lengths, the mask as data, cached block tables, the sink as an extra key so the output is rounded
@@ -82,12 +83,15 @@ def _flex(query, key, value, mask, scale, sinks):
     return flex_cuda.flex_sink_attention(*detached, inputs, scale, None if sinks is None else sinks.detach())
 
 
+def _kernel_choice(module: torch.nn.Module) -> str:
+    return os.environ.get(KERNEL_ENV) or getattr(getattr(module, "config", None), "sink_flex_kernel", None) or "auto"
+
+
 def _select_kernel(module: torch.nn.Module, query: torch.Tensor, needs_grad: bool) -> str:
     device = query.device.type
     if device not in SUPPORTED_DEVICES:
         raise ValueError(f"sink_flex: unsupported device {query.device} (supported: {', '.join(SUPPORTED_DEVICES)})")
-    config = getattr(module, "config", None)
-    choice = os.environ.get(KERNEL_ENV) or getattr(config, "sink_flex_kernel", None) or "auto"
+    choice = _kernel_choice(module)
     if choice not in KERNELS:
         raise ValueError(
             f"sink_flex: unknown kernel {choice!r} from {KERNEL_ENV} / config.sink_flex_kernel, use {KERNELS}"
@@ -193,7 +197,8 @@ def sink_flex_attention_forward(
     needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (query, key, value, s_aux))
     kernel = _select_kernel(module, query, needs_grad)
 
-    if s_aux is None and (rows := _plain_causal_rows(mask, query, key)) is not None:
+    fused = s_aux is None and _kernel_choice(module) == "auto"  # a forced kernel runs as forced
+    if fused and (rows := _plain_causal_rows(mask, query, key)) is not None:
         return _sdpa_causal(query, key, value, rows, scale).transpose(1, 2).contiguous(), None
     if kernel == "flex" and not isinstance(mask, torch.Tensor):
         out = _flex(query, key, value, mask, scale, s_aux)
