@@ -13,7 +13,8 @@ backward and optimizer step; the trainer's defaults, activation checkpointing in
 episodes: ``--episodes`` lists batches, each ``LENxN[+LENxN...]`` (a group of N episodes of LEN tokens per term:
 a quarter prompt, then sampled turns of 64 tokens between observations of 192), handed to the trainer in place of
 its rollout. ``--packing padded packed`` runs each with TRL's padded update and with packed rows
-(``pack_updates``); ``step_s`` is the trainer's ``time/update_s``, the peak covers the whole step.
+(``pack_updates``); ``step_s`` is the trainer's ``time/update_s`` (wall), ``cpu_s`` the step's CPU time (less
+disturbed by other jobs on a shared machine), the peak covers the whole step.
 
     python recipes/memory_benchmark.py --backends eager sink_flex --lengths 1024 2048 4096 8192
     python recipes/memory_benchmark.py --device cuda --presets gpt-oss-20b-4l --backends eager flex_attention sink_flex
@@ -117,6 +118,7 @@ class Point:
     tokens: int | None = None  # grpo: real tokens of the batch
     padded_tokens: int | None = None  # grpo: B x T of TRL's padded layout
     rows: int | None = None  # grpo, packed: rows of the policy pass
+    cpu_s: float | None = None  # grpo: CPU seconds of the step incl. optimizer (all threads; less noisy than wall)
 
 
 def _status_kb(field: str) -> int:
@@ -299,6 +301,11 @@ def run_grpo_point(point: Point, seed: int, steps: int) -> Point:
         def on_step_begin(self, args, state, control, **kw):
             if state.global_step == warmup:
                 measured["baseline"] = memory.start()
+            measured["cpu_start"] = time.process_time()
+
+        def on_step_end(self, args, state, control, **kw):
+            if state.global_step > warmup:
+                measured.setdefault("cpu", []).append(time.process_time() - measured["cpu_start"])
 
     trainer.add_callback(Measure())
     trainer.train()
@@ -312,7 +319,7 @@ def run_grpo_point(point: Point, seed: int, steps: int) -> Point:
                                        max(len(e.completion_ids) for e in episodes)),
         rows=len(packer.last_rows) if packer is not None and packer.last_rows else None,
         tokens_per_s=round(sum(len(e) for e in episodes) / statistics.median(update_s), 1),
-        load_avg=round(os.getloadavg()[0], 2),
+        load_avg=round(os.getloadavg()[0], 2), cpu_s=round(statistics.median(measured["cpu"]), 3),
     )
 
 
@@ -388,7 +395,7 @@ def markdown_grpo(points: list[Point]) -> str:
         ratio = packings == list(PACKINGS)
         lines += [f"\n**{preset}** on {device}, one MultiTurnGRPOTrainer step"
                   f"{', activation checkpointing' if checkpointing else ''}{f', beta {beta}' if beta else ''}: "
-                  "peak memory GB / update s", ""]
+                  "peak memory GB / update s / CPU s of the step", ""]
         header = [f"{b} {k}" for b in backends for k in packings] + [f"{b} packed/padded" for b in backends if ratio]
         lines.append("| episodes | tokens (padded layout) | " + " | ".join(header) + " |")
         lines.append("|---" * (len(header) + 2) + "|")
@@ -405,7 +412,10 @@ def markdown_grpo(points: list[Point]) -> str:
 def _ratio(padded: Point | None, packed: Point | None) -> str:
     if not (padded and packed and padded.status == packed.status == "ok" and padded.peak_gb and padded.step_s):
         return "-"
-    return f"{packed.peak_gb / padded.peak_gb:.2f} / {packed.step_s / padded.step_s:.2f}"
+    cells = [packed.peak_gb / padded.peak_gb, packed.step_s / padded.step_s]
+    if padded.cpu_s and packed.cpu_s:
+        cells.append(packed.cpu_s / padded.cpu_s)
+    return " / ".join(f"{c:.2f}" for c in cells)
 
 
 def _cell(p: Point | None) -> str:
@@ -413,7 +423,7 @@ def _cell(p: Point | None) -> str:
         return "-"
     if p.status != "ok":
         return p.status.split(":")[0].upper()
-    return f"{p.peak_gb:.2f} / {p.step_s:.1f}"
+    return f"{p.peak_gb:.2f} / {p.step_s:.1f}" + (f" / {p.cpu_s:.1f}" if p.cpu_s is not None else "")
 
 
 def plot(points: list[Point], path: Path) -> None:

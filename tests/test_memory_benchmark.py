@@ -82,7 +82,7 @@ def test_grpo_mode_runs_a_trainer_step_padded_and_packed(tmp_path):
     assert padded.tokens == packed.tokens == 2 * 48 + 2 * 160
     assert padded.padded_tokens == 4 * (40 + 120)  # longest prompt + longest completion, per episode
     assert padded.rows is None and packed.rows == 3  # 160 | 160 | 48 + 48
-    assert all(p.checkpointing and p.peak_gb > 0 and p.step_s > 0 for p in points)
+    assert all(p.checkpointing and p.peak_gb > 0 and p.step_s > 0 and p.cpu_s > 0 for p in points)
     rows = json.loads((tmp_path / "memory_benchmark.json").read_text())
     assert [r["packing"] for r in rows] == ["padded", "packed"] and rows[0]["mode"] == "grpo"
     table = (tmp_path / "memory_benchmark.md").read_text()
