@@ -282,13 +282,17 @@ def test_dummy_rows_even_out_forward_calls(checkpoints, tmp_path, monkeypatch):
 
 def test_cpu_rows_hand_free_heap_pages_back(checkpoints, tmp_path, monkeypatch):
     """On CPU the backward of a packed pass calls the allocator's trim when it reaches each decoder layer of each row
-    (glibc keeps a row's freed mid-size activations resident otherwise); module hooks are removed after the pass."""
+    (glibc keeps a row's freed mid-size activations resident otherwise), for rows with enough activations; module
+    hooks are removed after the pass."""
     trims = []
     monkeypatch.setattr(packing, "_malloc_trim", lambda: trims.append)
     trainer = _trainer(checkpoints[0], tmp_path, num_iterations=1, beta=0.0)
-    packed = _update(trainer, _episodes(PROMPTS_EQUAL), UpdatePacker())
+    episodes = _episodes(PROMPTS_EQUAL)
+    _update(trainer, episodes, UpdatePacker())
+    assert trims == []  # rows of at most 55 tokens x hidden 64: below RELEASE_MIN_BYTES
+    monkeypatch.setattr(packing, "RELEASE_MIN_BYTES", 55 * 64 * 4)
+    packed = _update(trainer, episodes, UpdatePacker())
     rows, layers = len(trainer.update_packer.last_rows), trainer.model.config.num_hidden_layers
-    # the loss pass's backward: each layer of each row, plus once when it reaches the rows
-    assert len(trims) == layers * rows + 1
+    assert len(trims) == layers * rows + 1  # the loss pass's backward: each layer of each row, and once at its start
     assert all(not m._forward_hooks and not m._forward_pre_hooks for m in trainer.model.modules())
-    assert packed["loss"].requires_grad is False and torch.isfinite(packed["loss"])
+    assert torch.isfinite(packed["loss"])

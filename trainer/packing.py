@@ -49,6 +49,10 @@ PACKED_ATTENTION = frozenset(
     {"sink_flex", "eager", "sdpa", "flex_attention", "flash_attention_2", "flash_attention_3"}
 )
 PROBE_TOKENS = 16  # per probe document
+# Rows whose [tokens, hidden] fp32 activations reach this size hand free heap pages back in the backward (see
+# `heap_released_in_backward`); below it the activations are small and re-faulting the released pages costs more
+# (measured: 2K-token rows of gpt-oss-small, hidden 256, 2 MiB: +13% time for -0.15 GB; 4K rows: no time cost).
+RELEASE_MIN_BYTES = 4 << 20
 PROBE_TOLERANCE = {True: 1e-4, False: 5e-2}  # max |logprob difference|, fp32 vs reduced precision
 
 
@@ -68,7 +72,8 @@ def release_free_heap(*_) -> None:
 @contextlib.contextmanager
 def heap_released_in_backward(model: torch.nn.Module):
     """While active, each decoder layer (transformers' `GradientCheckpointingLayer`) that runs with grad gets a hook
-    on its output that hands free heap pages back to the OS when the backward reaches the layer. For CPU rows.
+    on its output that hands free heap pages back to the OS when the backward reaches the layer. For CPU rows of
+    at least `RELEASE_MIN_BYTES` of activations.
 
     Why: glibc raises its mmap threshold (up to 32 MiB) as large blocks are freed, so afterwards a row's mid-size
     activations (8-16 MiB at 8-16K tokens) come from the heap, and the freed ones stay resident between the
@@ -234,11 +239,13 @@ class UpdatePacker:
         return self._run(forward, built, input_ids.shape[0], logits_to_keep)
 
     def _run(self, forward, rows: list[Row], batch_size: int, logits_to_keep: int):
-        cpu = rows[0].input_ids.device.type == "cpu"
-        with heap_released_in_backward(forward.module) if cpu else contextlib.nullcontext():
+        longest = max(row.input_ids.shape[1] for row in rows)
+        release = rows[0].input_ids.device.type == "cpu" and longest * forward.config.hidden_size * 4 >= \
+            RELEASE_MIN_BYTES
+        with heap_released_in_backward(forward.module) if release else contextlib.nullcontext():
             outputs = [forward(row.input_ids, row.position_ids, row.labels) for row in rows]
         logps = scatter(rows, [o.log_probs for o in outputs], batch_size, logits_to_keep)
-        if cpu and logps.requires_grad:
+        if release and logps.requires_grad:
             logps.register_hook(release_free_heap)  # runs when the backward reaches the rows
         entropies = None
         if forward.entropy:
