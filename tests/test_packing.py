@@ -187,6 +187,18 @@ def test_packed_update_equals_padded(case, checkpoints, tmp_path, monkeypatch):
         assert padded["aux"] is not None and abs(packed["aux"].item() - padded["aux"].item()) < TOL
 
 
+def test_episodes_longer_than_the_budget_get_rows_of_their_own(checkpoints, tmp_path, caplog):
+    trainer = _trainer(checkpoints[4], tmp_path, num_iterations=1, beta=0.0)
+    episodes = _episodes(PROMPTS_EQUAL)  # 33, 15, 55 and 28 tokens
+    padded = _update(trainer, episodes, None)
+    with caplog.at_level(logging.WARNING, logger="trainer.packing"):
+        packed = _update(trainer, episodes, UpdatePacker(30))
+    assert trainer.update_packer.last_rows == [[2], [0], [3], [1]]  # 15 + 28 > 30: nothing shares a row either
+    assert [r.message for r in caplog.records] == [
+        "pack_updates: an episode of 55 tokens exceeds max_packed_tokens=30; each such episode gets a row of its own"]
+    assert _max_diff(packed["logps"], padded["logps"]) < TOL
+
+
 def test_left_padded_prefix_equals_each_episode_alone(checkpoints, tmp_path, monkeypatch):
     """With a visible prefix and unequal prompts, packed rows give each episode what it gets alone (no padding),
     as the rollout scored it; the padded batch does not (its pad slots take the prefix's key indices)."""
