@@ -43,14 +43,21 @@ class _Tiles:
                 h = torch.zeros((), dtype=torch.long, device=device)
                 mask.cache["blockwise_mods"] = {False: mask.mask_mod, True: mask.tile_mod}, b, h
             self.mods, self.b, self.h = mask.cache["blockwise_mods"]
-        elif isinstance(mask, BlockMask):  # its block structure (union over batch) picks the tiles, mask_mod masks them
+        elif isinstance(mask, BlockMask):
+            # its block structure (union over batch) picks the tiles; mask_mod masks the partial ones and, as in
+            # flex, tiles that are full in every sequence skip it
             blocks = mask.to_dense()
             if blocks.shape[1] != 1:
                 raise ValueError("sink_flex: per-head BlockMasks are not supported by the blockwise kernel")
             any_vis = blocks.any(0)[0].cpu()
+            all_vis = torch.zeros_like(any_vis)
+            if mask.full_kv_num_blocks is not None:
+                full = BlockMask.from_kv_blocks(mask.full_kv_num_blocks, mask.full_kv_indices,
+                                                BLOCK_SIZE=mask.BLOCK_SIZE, seq_lengths=mask.seq_lengths)
+                all_vis = full.to_dense().bool().all(0)[0].cpu()
             q_block, kv_block = mask.BLOCK_SIZE
-            self.plan = _plan(any_vis, torch.zeros_like(any_vis), q_block, kv_block, q_len, kv_len, KV_CHUNK)
-            self.mods = {False: mask.mask_mod, True: mask.mask_mod}
+            self.plan = _plan(any_vis, all_vis, q_block, kv_block, q_len, kv_len, KV_CHUNK)
+            self.mods = {False: mask.mask_mod, True: None}
             # flex calls mask_mod with the real batch index even when the tables broadcast over the batch
             self.b = torch.arange(batch_size, device=device)[:, None, None]
             self.h = torch.zeros((), dtype=torch.long, device=device)

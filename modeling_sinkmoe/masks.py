@@ -23,7 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
-from torch.nn.attention.flex_attention import and_masks, or_masks
+from torch.nn.attention.flex_attention import BlockMask, and_masks, or_masks
 from transformers import masking_utils
 
 MaskMod = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
@@ -36,6 +36,8 @@ __all__ = [
     "offset_mask",
     "or_masks",
     "padding_mask",
+    "prefix_tree_block_mask",
+    "prefix_tree_mask",
     "prefix_mask",
     "recognize_mask_function",
     "sliding_window_mask",
@@ -244,3 +246,64 @@ def block_structure(
     prefix_any = causal_any & (k0 < prefix)
     prefix_all = causal_all & (k1 < prefix)
     return window_any | prefix_any, window_all | prefix_all
+
+
+def prefix_tree_mask(position: torch.Tensor, reach: torch.Tensor, window: int | None, prefix: int) -> MaskMod:
+    """Attention over a row of token sequences laid out as a prefix tree (depth first, a shared prefix once).
+
+    ``position[i]`` is token i's position in its sequence; ``reach[i]`` is the end of the index range holding token
+    i's own node and its subtree (the tokens that continue it). Query q sees key kv iff ``kv <= q < reach[kv]``
+    (kv is on q's path to the root), within the window by *position* (``pos[q] - pos[kv] < window``) or
+    ``pos[kv] < prefix``, so every path sees exactly what its sequence alone sees. Separate documents are the
+    special case of one node each. Indices are local (one row, batch 1).
+    """
+
+    def on_path(b, h, q_idx, kv_idx):
+        return (kv_idx <= q_idx) & (q_idx < reach[kv_idx])
+
+    if window is None:
+        return on_path
+
+    def in_window(b, h, q_idx, kv_idx):
+        return (position[q_idx] - position[kv_idx] < window) | (position[kv_idx] < prefix)
+
+    return and_masks(on_path, in_window)
+
+
+def prefix_tree_block_mask(position: torch.Tensor, reach: torch.Tensor, window: int | None, prefix: int,
+                           block: int = 128) -> BlockMask:
+    """:func:`prefix_tree_mask` as a ``[1, 1, L, L]`` BlockMask, its block tables from per-block ranges of index,
+    position and reach (O((L/block)^2) booleans, never L x L): a tile is visited when some pair in it may be
+    visible, and marked fully visible only when every pair is."""
+    length = position.shape[0]
+    pad = -length % block
+
+    def ranges(t: torch.Tensor, fill_lo: int, fill_hi: int) -> tuple[torch.Tensor, torch.Tensor]:
+        lo = torch.nn.functional.pad(t, (0, pad), value=fill_lo).view(-1, block).amin(1)
+        hi = torch.nn.functional.pad(t, (0, pad), value=fill_hi).view(-1, block).amax(1)
+        return lo, hi
+
+    big = 1 << 40
+    index = torch.arange(length, device=position.device)
+    i_lo, i_hi = ranges(index, big, -1)  # padded tail: no index, so it never widens a range
+    p_lo, p_hi = ranges(position, big, -big)
+    r_lo, r_hi = ranges(reach, big, -1)
+    q, k = (slice(None), None), (None, slice(None))
+    any_visible = (i_lo[k] <= i_hi[q]) & (i_lo[q] < r_hi[k])
+    all_visible = (i_hi[k] <= i_lo[q]) & (i_hi[q] < r_lo[k])
+    if window is not None:
+        any_visible &= (p_lo[q] - p_hi[k] < window) | (p_lo[k] < prefix)
+        all_visible &= (p_hi[q] - p_lo[k] < window) | (p_hi[k] < prefix)
+    partial = any_visible & ~all_visible
+
+    def tables(dense: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        counts = dense.sum(-1, dtype=torch.int32)
+        order = torch.argsort((~dense).to(torch.int8), dim=-1, stable=True).to(torch.int32)  # visible blocks first
+        return counts[None, None], order[None, None]
+
+    # kernels may evaluate the mask on the ragged tail of the last key block (and flex on the sink's slot after it)
+    tail = pad + block
+    mask_mod = prefix_tree_mask(torch.nn.functional.pad(position, (0, tail), value=big),
+                                torch.nn.functional.pad(reach, (0, tail), value=0), window, prefix)
+    return BlockMask.from_kv_blocks(*tables(partial), *tables(all_visible), BLOCK_SIZE=block, mask_mod=mask_mod,
+                                    seq_lengths=(length, length))

@@ -25,7 +25,8 @@ from transformers import AutoModelForCausalLM, AutoTokenizer, masking_utils
 from trl import GRPOTrainer
 
 from modeling_sinkmoe import blockwise
-from trainer import Episode, MultiTurnGRPOConfig, MultiTurnGRPOTrainer, packing
+from modeling_sinkmoe.masks import prefix_tree_block_mask
+from trainer import Episode, MultiTurnGRPOConfig, MultiTurnGRPOTrainer, adapter, packing
 from trainer.packing import UpdatePacker, plan_rows, real_spans
 
 TOL = 1e-5
@@ -174,6 +175,10 @@ def test_packed_update_equals_padded(case, checkpoints, tmp_path, monkeypatch):
         assert max(len(r) for r in rows) == 3
     assert list(trainer.update_packer.probed.values()) == [True, True]  # policy and reference model probed
     assert padded["inputs"]["completion_mask"].float().mean() < 0.7  # the padded batch is mostly padding
+    _assert_same_update(packed, padded, overrides)
+
+
+def _assert_same_update(packed, padded, overrides):
     for key in ("old_per_token_logps", "ref_per_token_logps"):
         assert _max_diff(packed["inputs"][key], padded["inputs"][key]) < TOL, key
     assert _max_diff(packed["logps"], padded["logps"]) < TOL
@@ -185,6 +190,52 @@ def test_packed_update_equals_padded(case, checkpoints, tmp_path, monkeypatch):
     assert max(padded["grads"][n].abs().max() for n in padded["grads"] if n.endswith("sinks")) > 1e-3
     if overrides.get("router_aux_loss_coef"):
         assert padded["aux"] is not None and abs(packed["aux"].item() - padded["aux"].item()) < TOL
+
+
+def _shared_episodes() -> list[Episode]:
+    """Two groups whose prompts share 6 leading tokens; in group a the episodes share their first reply, in group b
+    episode 3 is a prefix of episode 2 (it ended where 2 went on): a prefix tree three levels deep."""
+    g = torch.Generator().manual_seed(1)
+    ids = lambda n: torch.randint(5, 1000, (n,), generator=g).tolist()  # noqa: E731
+    system, prompt_a, prompt_b, reply = ids(6), ids(6), ids(6), ids(5)
+    specs = [(prompt_a, [reply, ids(9), ids(7)], 1.0), (prompt_a, [reply, ids(4), ids(11), ids(3)], 0.0),
+             (prompt_b, [ids(6), ids(10), ids(8)], 0.5), (prompt_b, None, 0.0)]
+    episodes = []
+    for prompt, parts, reward in specs:
+        e = Episode(row={"task_id": "t"}, prompt_ids=system + prompt)
+        parts = parts or [episodes[2].completion_ids[:6]]
+        for k, part in enumerate(parts):
+            (e.add_sampled(part, None) if k % 2 == 0 else e.add_context(part))
+        e.finish("complete", reward)
+        episodes.append(e)
+    assert episodes[2].token_ids[: len(episodes[3].token_ids)] == episodes[3].token_ids
+    return episodes
+
+
+@pytest.mark.parametrize("budget, overrides", [
+    (None, {"router_aux_loss_coef": 0.01}),
+    (40, {"activation_checkpointing": True, "temperature": 0.7}),
+], ids=["one-tree-aux", "split-trees-ckpt-temp"])
+def test_shared_prefixes_computed_once_equal_padded(budget, overrides, checkpoints, tmp_path, monkeypatch):
+    """Shared prompts and replies are computed once (prefix-tree rows), and the update is still TRL's padded one:
+    logprobs, entropies, old/reference logprobs, loss, every gradient, the load-balancing loss (tokens weighted by
+    the episodes through them)."""
+    _small_tiles(monkeypatch)
+    trainer = _trainer(checkpoints[4], tmp_path, **overrides)
+    episodes = _shared_episodes()
+    padded = _update(trainer, episodes, None)
+    packed = _update(trainer, episodes, UpdatePacker(budget))
+    lengths = [len(e.token_ids) for e in episodes]
+    if budget is None:
+        assert trainer.update_packer.last_rows == [[0, 1, 3, 2]]  # one tree (depth-first order), one row
+    else:
+        assert len(trainer.update_packer.last_rows) >= 2
+    seqs = [torch.tensor(e.token_ids) for e in episodes]
+    units, _ = packing.make_units(seqs, share=True)
+    # the system prompt once instead of 4x, group a's prompt + reply once instead of 2x, episode 3 inside episode 2;
+    # two nodes with two children each: their last token twice
+    assert len(units) == 1 and len(units[0]) == sum(lengths) - 6 * 3 - (6 + 5) - (6 + 6) + 2
+    _assert_same_update(packed, padded, overrides)
 
 
 def test_episodes_longer_than_the_budget_get_rows_of_their_own(checkpoints, tmp_path, caplog):
@@ -222,11 +273,18 @@ def test_left_padded_prefix_equals_each_episode_alone(checkpoints, tmp_path, mon
     print(f"padded batch vs episodes alone, visible prefix 4 under left padding: max |dlogp| {deviation:.3f}")
 
 
-def test_probe_failure_falls_back_to_padded(checkpoints, tmp_path, monkeypatch, caplog):
-    """A model whose mask would ignore the documents (here: transformers' packed detection switched off) fails the
-    probe; the update is TRL's padded one, with one log line."""
+def _crossing_tree_mask(position, reach, window, prefix, block=128):
+    return prefix_tree_block_mask(position, torch.full_like(reach, reach.shape[0]), window, prefix, block)
+
+
+@pytest.mark.parametrize("attn", ["eager", "sink_flex"])
+def test_probe_failure_falls_back_to_padded(attn, checkpoints, tmp_path, monkeypatch, caplog):
+    """A model whose mask would ignore the documents fails the probe; the update is TRL's padded one, with one log
+    line. Broken here: transformers' packed detection (eager: documents from position ids), the prefix-tree mask
+    (sink_flex: every key reaches the end of the row)."""
     monkeypatch.setattr(masking_utils, "find_packed_sequence_indices", lambda position_ids: None)
-    trainer = _trainer(checkpoints[0], tmp_path, num_iterations=1, beta=0.0)
+    monkeypatch.setattr(adapter, "prefix_tree_block_mask", _crossing_tree_mask)
+    trainer = _trainer(checkpoints[0], tmp_path, attn, num_iterations=1, beta=0.0)
     episodes = _episodes(PROMPTS_UNEQUAL)
     padded = _update(trainer, episodes, None)
     with caplog.at_level(logging.WARNING, logger="trainer.packing"):
@@ -272,8 +330,6 @@ def test_pack_updates_switch(checkpoints, tmp_path):
 def test_dummy_rows_even_out_forward_calls(checkpoints, tmp_path, monkeypatch):
     """A process with fewer rows than another tops up with dummy rows (every process makes the same forward calls);
     they change nothing."""
-    from trainer import adapter
-
     trainer = _trainer(checkpoints[4], tmp_path, num_iterations=1)
     episodes = _episodes(PROMPTS_EQUAL)
     padded = _update(trainer, episodes, None)
@@ -281,11 +337,11 @@ def test_dummy_rows_even_out_forward_calls(checkpoints, tmp_path, monkeypatch):
     forward = adapter.PackedForward.__call__
     monkeypatch.setattr(adapter.PackedForward, "global_max", lambda self, v: [v[0], v[1] + 2] if len(v) > 1 else v)
     monkeypatch.setattr(adapter.PackedForward, "__call__",
-                        lambda self, *a: calls.append(a[0].shape) or forward(self, *a))
+                        lambda self, row: calls.append(row.input_ids.shape) or forward(self, row))
     packed = _update(trainer, episodes, UpdatePacker())
     rows = len(trainer.update_packer.last_rows)
     assert calls.count((1, 2)) == 3 * 2  # 2 dummy rows in each of the reference, loss and check passes
-    assert len(calls) == 2 * 2 + 3 * (rows + 2)  # + 2 probe calls for the policy and 2 for the reference
+    assert len(calls) == 2 * 4 + 3 * (rows + 2)  # + 4 probe calls for the policy and 4 for the reference
     assert _max_diff(packed["logps"], padded["logps"]) < TOL
     assert _max_diff(packed["inputs"]["ref_per_token_logps"], padded["inputs"]["ref_per_token_logps"]) < TOL
     for name, grad in padded["grads"].items():

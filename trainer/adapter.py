@@ -30,7 +30,8 @@ from typing import Any
 import torch
 import trl
 
-from trainer.packing import RowOutput
+from modeling_sinkmoe.masks import prefix_tree_block_mask
+from trainer.packing import TREE_ATTENTION, Row, RowOutput
 
 TRL_VERSION = "1.16"
 if not trl.__version__.startswith(TRL_VERSION + "."):
@@ -63,8 +64,10 @@ class GRPOHooks:
 
 
 class PackedForward:
-    """One packed row `[1, L]` through TRL's fused LM head (temperature, fp32 head cast) with per-document position
-    ids and no attention mask: `RowOutput(log_probs [1, L - 1], entropy, router logits per layer)`."""
+    """One packed row `[1, L]` through TRL's fused LM head (temperature, fp32 head cast): `RowOutput(log_probs
+    [1, L - 1], entropy, router logits per layer)`. With a prefix-tree attention (`tree`) the row's mask goes in as
+    BlockMasks, one per layer type (which the model's mask builders pass through as prebuilt); otherwise the model
+    gets position ids only and derives its document mask from them."""
 
     def __init__(self, trainer, model, entropy: bool, router_logits: bool):
         self.trainer, self.model, self.entropy, self.router_logits = trainer, model, entropy, router_logits
@@ -75,20 +78,46 @@ class PackedForward:
         self.attn_implementation = self.causal_lm.config._attn_implementation
         dtype = next(self.causal_lm.parameters()).dtype
         self.fp32 = dtype == torch.float32 and trainer.accelerator.mixed_precision == "no"
+        self.layer_types = self._layer_types(self.config)
+        self.tree = self.attn_implementation in TREE_ATTENTION and self.layer_types is not None
 
-    def __call__(self, input_ids, position_ids, labels) -> RowOutput:
-        captured = []
-        hook = None
+    @staticmethod
+    def _layer_types(config) -> set[str] | None:
+        """The attention layer types a mask must be given for, or None when we cannot tell (a sliding window with
+        no `layer_types`, or other kinds of layers): those models keep the position-derived document mask."""
+        types = getattr(config, "layer_types", None)
+        if types is None:
+            return None if getattr(config, "sliding_window", None) else {"full_attention"}
+        types = set(types)
+        return types if types <= {"full_attention", "sliding_attention"} else None
+
+    def masks(self, row: Row):
+        """The row's prefix-tree BlockMask (models with full attention only) or one per layer type."""
+        position = row.position_ids[0]
+        built = {"full_attention": prefix_tree_block_mask(position, row.reach, None, 0)}
+        if "sliding_attention" in self.layer_types:
+            prefix = int(getattr(self.config, "visible_prefix_length", 0) or 0)
+            built["sliding_attention"] = prefix_tree_block_mask(position, row.reach, self.config.sliding_window,
+                                                                prefix)
+            return built
+        return built["full_attention"]
+
+    def __call__(self, row: Row) -> RowOutput:
+        captured, hooks = [], []
+        backbone = self.causal_lm.base_model
         if self.router_logits:  # the fused head keeps only its own (per-row) aux loss; the packer needs the logits
-            hook = self.causal_lm.base_model.register_forward_hook(
-                lambda module, args, output: captured.append(output.router_logits))
+            hooks.append(backbone.register_forward_hook(lambda module, args, out: captured.append(out.router_logits)))
+        if self.tree:  # given to the backbone only: TRL's fused head would read a mask it is passed as padding
+            masks = self.masks(row)
+            hooks.append(backbone.register_forward_pre_hook(
+                lambda module, args, kwargs: (args, {**kwargs, "attention_mask": masks}), with_kwargs=True))
         kwargs = {"output_router_logits": True} if self.router_logits else {}
         try:
             with self.trainer.accelerator.autocast():
-                out = self.model(input_ids=input_ids, position_ids=position_ids, labels=labels, fused_lm_head=True,
-                                 **kwargs)
+                out = self.model(input_ids=row.input_ids, position_ids=row.position_ids, labels=row.labels,
+                                 fused_lm_head=True, **kwargs)
         finally:
-            if hook is not None:
+            for hook in hooks:
                 hook.remove()
         return RowOutput(out.log_probs, out.entropy if self.entropy else None, captured[-1] if captured else None)
 

@@ -23,6 +23,13 @@ forwards are collective and DDP broadcasts buffers in forward.
 On CPU the backward hands glibc's free heap pages back to the OS at each decoder layer of each row
 (`heap_released_in_backward`), without which a row's freed mid-size activations stay resident.
 
+Shared prefixes: with an attention that takes a prefix-tree mask (`TREE_ATTENTION`: sink_flex), episodes that
+share a prefix (a group's reset prompt; in tau2, every task's policy prompt) are laid out as one prefix tree
+(`lay_out`): the shared tokens appear once, each branch continues with the positions its episode has, and the mask
+(`modeling_sinkmoe.masks.prefix_tree_mask`) lets every token see exactly its own episode's earlier tokens. A node
+with several continuations hands its last token to each child, so that each child's first output scores that
+child's next token. The load-balancing loss weights each token by the number of episodes through it.
+
 This module plans rows and moves tensors; calling the model is `trainer.adapter.PackedForward`'s job.
 """
 
@@ -48,7 +55,10 @@ IGNORE = -100
 PACKED_ATTENTION = frozenset(
     {"sink_flex", "eager", "sdpa", "flex_attention", "flash_attention_2", "flash_attention_3"}
 )
-PROBE_TOKENS = 16  # per probe document
+# Attention implementations that take the prefix-tree BlockMask (shared prefixes computed once); the probe checks it.
+TREE_ATTENTION = frozenset({"sink_flex"})
+MIN_SHARED_TOKENS = 2  # episodes sharing at least this many leading tokens go into one prefix tree
+PROBE_TOKENS = 16  # per probe document (at least a sliding window more, so the probe crosses the window)
 # Rows whose [tokens, hidden] fp32 activations reach this size hand free heap pages back in the backward (see
 # `heap_released_in_backward`); below it the activations are small and re-faulting the released pages costs more
 # (measured: 2K-token rows of gpt-oss-small, hidden 256, 2 MiB: +13% time for -0.15 GB; 4K rows: no time cost).
@@ -129,47 +139,176 @@ def real_spans(attention_mask: torch.Tensor) -> tuple[list[int], list[int]] | No
 
 
 @dataclass
+class Unit:
+    """Episodes laid out as a prefix tree, depth first: tokens they share appear once (see :func:`lay_out`)."""
+
+    members: list[int]  # episode indices, in layout (depth-first) order
+    ids: torch.Tensor  # [n]
+    position: torch.Tensor  # [n] each token's position in its episodes
+    reach: torch.Tensor  # [n] end (exclusive, unit-local) of the token's node and subtree: who may attend to it
+    weight: torch.Tensor  # [n] the number of episodes through each token
+    paths: dict[int, torch.Tensor]  # episode -> unit-local index of each of its tokens
+
+    def __len__(self) -> int:
+        return self.ids.shape[0]
+
+
+def common_prefix(a: torch.Tensor, b: torch.Tensor) -> int:
+    n = min(a.shape[0], b.shape[0])
+    differ = (a[:n] != b[:n]).nonzero()
+    return int(differ[0, 0]) if differ.numel() else n
+
+
+def lay_out(seqs: Sequence[torch.Tensor], members: Sequence[int], lcp) -> Unit:
+    """One prefix tree of `members` (`lcp(i, j)`: common prefix length, `lcp(i, i)` = length), depth first.
+
+    A node holds the tokens its episodes share; where they part at token c, the node ends before token c - 1
+    and every child starts with its own copy of token c - 1, whose output scores the child's token c (one output
+    position scores one label). An episode that ends at c has its last token in the first child's copy.
+    """
+    segments: list[list] = []  # [source episode, first token, end token, weight, subtree end] in layout order
+    path: dict[int, list[tuple[int, int, int]]] = {m: [] for m in members}  # (first token, end token, layout start)
+    extra: list[tuple[int, int]] = []  # (layout index, weight) of ended episodes' last tokens
+    order: list[int] = []
+    size = 0
+
+    def node(group: list[int], start: int) -> None:
+        nonlocal size
+        common = min(lcp(group[0], m) for m in group)
+        going = [m for m in group if lcp(m, m) > common]
+        end = common - 1 if going else common
+        segment = [group[0], start, end, len(group), None]
+        segments.append(segment)
+        for m in group:
+            path[m].append((start, end, size))
+        size += end - start
+        if not going:
+            order.extend(group)
+        else:
+            ended = [m for m in group if lcp(m, m) == common]
+            parts: dict[int, list[int]] = {}
+            for m in going:
+                parts.setdefault(int(seqs[m][common]), []).append(m)
+            for j, part in enumerate(parts.values()):
+                if j == 0 and ended:
+                    for m in ended:
+                        path[m].append((common - 1, common, size))
+                    extra.append((size, len(ended)))
+                    order.extend(ended)
+                node(part, common - 1)
+        segment[4] = size
+
+    node(list(members), 0)
+    device = seqs[members[0]].device
+    full = lambda n, v: torch.full((n,), v, dtype=torch.long, device=device)  # noqa: E731
+    ids = torch.cat([seqs[m][a:b] for m, a, b, _, _ in segments])
+    position = torch.cat([torch.arange(a, b, device=device) for _, a, b, _, _ in segments])
+    reach = torch.cat([full(b - a, r) for _, a, b, _, r in segments])
+    weight = torch.cat([full(b - a, w) for _, a, b, w, _ in segments])
+    for index, w in extra:
+        weight[index] += w
+    paths = {m: torch.cat([torch.arange(o, o + b - a, device=device) for a, b, o in path[m]]) for m in members}
+    return Unit(order, ids, position, reach, weight, paths)
+
+
+def make_units(seqs: Sequence[torch.Tensor], share: bool) -> tuple[list[Unit], object]:
+    """One unit per episode, or (`share`) one prefix tree per cluster of episodes sharing at least
+    `MIN_SHARED_TOKENS` leading tokens with the cluster's first episode. Empty episodes are left out. Returns the
+    units and the `lcp` function (cached) for re-laying parts of them out."""
+    cache: dict[tuple[int, int], int] = {}
+
+    def lcp(i: int, j: int) -> int:
+        if i == j:
+            return seqs[i].shape[0]
+        key = (min(i, j), max(i, j))
+        if key not in cache:
+            cache[key] = common_prefix(seqs[i], seqs[j])
+        return cache[key]
+
+    clusters: list[list[int]] = []
+    for i, seq in enumerate(seqs):
+        if seq.shape[0] == 0:
+            continue
+        home = next((c for c in clusters if share and lcp(c[0], i) >= MIN_SHARED_TOKENS), None)
+        if home is None:
+            clusters.append([i])
+        else:
+            home.append(i)
+    return [lay_out(seqs, c, lcp) for c in clusters], lcp
+
+
+def split_units(units: list[Unit], seqs: Sequence[torch.Tensor], lcp, budget: int) -> list[Unit]:
+    """Trees larger than `budget` are cut into consecutive (depth-first) groups of episodes that fit, each group
+    its own tree (the shared prefix then appears once per group); a single episode over budget stays whole."""
+    out = []
+    for unit in units:
+        if len(unit) <= budget or len(unit.members) == 1:
+            out.append(unit)
+            continue
+        group = [unit.members[0]]
+        for m in unit.members[1:]:
+            if len(lay_out(seqs, [*group, m], lcp)) > budget:
+                out.append(lay_out(seqs, group, lcp))
+                group = [m]
+            else:
+                group.append(m)
+        out.append(lay_out(seqs, group, lcp))
+    return out
+
+
+@dataclass
 class Row:
-    """One packed row: model inputs `[1, L]` and where its scored outputs go."""
+    """One packed row: model inputs `[1, L]`, its prefix-tree mask data, and where its scored outputs go."""
 
     input_ids: torch.Tensor
     position_ids: torch.Tensor
     labels: torch.Tensor
+    reach: torch.Tensor  # [L] see `Unit.reach`, row-local
+    weight: torch.Tensor  # [L] episodes through each token (the load-balancing loss's token weights)
     src: torch.Tensor  # indices into the row's shifted outputs ([L - 1]: output t scores token t + 1)
     dst: torch.Tensor  # flat indices into TRL's [B * C] completion layout
     real: bool = True  # False for the dummy rows that even out forward calls across processes
 
 
-def build_row(input_ids: torch.Tensor, samples: list[int], starts: list[int], lengths: list[int],
+def build_row(units: list[Unit], seqs: Sequence[torch.Tensor], starts: list[int], prompt_width: int,
               logits_to_keep: int) -> Row:
-    """Concatenate the real tokens of `samples`; label the completion columns except each document's first token."""
-    prompt_width = input_ids.shape[1] - logits_to_keep
-    device = input_ids.device
-    ids, positions, columns, owners = [], [], [], []
-    for i in samples:
-        s, n = starts[i], lengths[i]
-        ids.append(input_ids[i, s : s + n])
-        positions.append(torch.arange(n, device=device))
-        columns.append(torch.arange(s, s + n, device=device))
-        owners.append(torch.full((n,), i, device=device))
-    ids, positions, columns, owners = (torch.cat(t) for t in (ids, positions, columns, owners))
-    scored = (columns >= prompt_width) & (positions > 0)
-    labels = torch.where(scored, ids, IGNORE)
-    target = scored.nonzero().squeeze(1)
-    dst = owners[target] * logits_to_keep + columns[target] - prompt_width
-    return Row(ids[None], positions[None], labels[None], target - 1, dst)
+    """Concatenate `units`; each episode's token t (t >= 1, in a completion column `starts[i] + t`) is scored by
+    the output at its token t - 1 on its own path."""
+    src, dst, targets, offset = [], [], [], 0
+    for unit in units:
+        for m in unit.members:
+            t = torch.arange(1, seqs[m].shape[0], device=unit.ids.device)
+            t = t[starts[m] + t >= prompt_width]
+            src.append(unit.paths[m][t - 1] + offset)
+            dst.append(m * logits_to_keep + starts[m] + t - prompt_width)
+            targets.append(seqs[m][t])
+        offset += len(unit)
+    ids = torch.cat([u.ids for u in units])
+    src, targets = torch.cat(src), torch.cat(targets)
+    if not torch.equal(ids[src + 1], targets):  # the layout's invariant: an output's next token is its label
+        raise RuntimeError("pack_updates: a packed row's labels do not follow its episodes (a layout bug)")
+    labels = torch.full_like(ids, IGNORE)
+    labels[src + 1] = targets
+    ends = torch.tensor([0] + [len(u) for u in units[:-1]], device=ids.device).cumsum(0)
+    reach = torch.cat([u.reach + e for u, e in zip(units, ends.tolist(), strict=True)])
+    position = torch.cat([u.position for u in units])
+    weight = torch.cat([u.weight for u in units])
+    return Row(ids[None], position[None], labels[None], reach, weight, src, torch.cat(dst))
 
 
 def dummy_row(input_ids: torch.Tensor) -> Row:
     """Two tokens that score nothing: the forward call a process makes when it has fewer rows than another."""
     ids = input_ids[:1, :2] if input_ids.shape[1] >= 2 else input_ids[:1, :1].repeat(1, 2)
     empty = torch.zeros(0, dtype=torch.long, device=input_ids.device)
-    return Row(ids, torch.arange(2, device=ids.device)[None], torch.full_like(ids, IGNORE), empty, empty, real=False)
+    position = torch.arange(2, device=ids.device)
+    return Row(ids, position[None], torch.full_like(ids, IGNORE), torch.full_like(position, 2),
+               torch.zeros_like(position), empty, empty, real=False)
 
 
 def scatter(rows: list[Row], values: list[torch.Tensor], batch_size: int, logits_to_keep: int) -> torch.Tensor:
     """The rows' outputs (`[1, L - 1]` each) at their `[B, C]` places, 0 elsewhere (as TRL's fused head leaves
-    unscored positions). Differentiable, and connected to every row's graph (dummy rows contribute 0)."""
+    unscored positions); a shared output goes to every episode it scores. Differentiable, and connected to every
+    row's graph (dummy rows contribute 0)."""
     flat = values[0].new_zeros(batch_size * logits_to_keep)
     dst = torch.cat([row.dst for row in rows])
     flat = flat.index_put((dst,), torch.cat([v[0, row.src] for row, v in zip(rows, values, strict=True)]))
@@ -180,11 +319,12 @@ def scatter(rows: list[Row], values: list[torch.Tensor], batch_size: int, logits
     return flat.view(batch_size, logits_to_keep)
 
 
-def aux_loss(router_logits: list[tuple[torch.Tensor, ...]], config) -> torch.Tensor:
-    """The load-balancing loss over all rows' tokens (per layer, rows concatenated), as TRL's fused head computes it
-    for one padded batch with its attention mask."""
+def aux_loss(router_logits: list[tuple[torch.Tensor, ...]], weights: list[torch.Tensor], config) -> torch.Tensor:
+    """The load-balancing loss over all rows' tokens (per layer, rows concatenated), each token weighted by the
+    episodes through it: what TRL's fused head computes for one padded batch with its attention mask."""
     layers = tuple(torch.cat(per_layer) for per_layer in zip(*router_logits, strict=True))
-    return load_balancing_loss_func(layers, config.num_experts, config.num_experts_per_tok, None)
+    weight = torch.cat(weights)[None]
+    return load_balancing_loss_func(layers, config.num_experts, config.num_experts_per_tok, weight)
 
 
 @dataclass
@@ -225,16 +365,26 @@ class UpdatePacker:
         if not self._verified(forward, input_ids, attention_mask):
             return None
         spans = real_spans(attention_mask)
-        rows = [] if spans is None else plan_rows(spans[1], self._budget(spans[1]))
+        rows: list[list[Unit]] = []
+        if spans is not None:
+            starts, lengths = spans
+            seqs = [input_ids[i, s : s + n] for i, (s, n) in enumerate(zip(starts, lengths, strict=True))]
+            units, lcp = make_units(seqs, share=forward.tree)
+            if units:
+                budget = self._budget(units, lengths)
+                units = split_units(units, seqs, lcp, budget)
+                rows = [[units[u] for u in r] for r in plan_rows([len(u) for u in units], budget)]
         holes, n_rows = forward.global_max([int(spans is None), len(rows)])
         if holes:  # every process falls back together: the padded forward makes other calls
             self.once("holes", "pack_updates: an attention_mask with holes (not one run of real tokens per row); "
                       "that batch stays padded")
             return None
-        self.last_rows = rows
-        self._describe(rows, spans[1], input_ids.shape)
-        starts, lengths = spans
-        built = [build_row(input_ids, r, starts, lengths, logits_to_keep) for r in rows]
+        if n_rows == 0:  # no real token anywhere
+            return None
+        self.last_rows = [[m for u in r for m in u.members] for r in rows]
+        self._describe(rows, lengths, input_ids.shape)
+        prompt_width = input_ids.shape[1] - logits_to_keep
+        built = [build_row(r, seqs, starts, prompt_width, logits_to_keep) for r in rows]
         built += [dummy_row(input_ids) for _ in range(n_rows - len(rows))]
         return self._run(forward, built, input_ids.shape[0], logits_to_keep)
 
@@ -243,7 +393,7 @@ class UpdatePacker:
         release = rows[0].input_ids.device.type == "cpu" and longest * forward.config.hidden_size * 4 >= \
             RELEASE_MIN_BYTES
         with heap_released_in_backward(forward.module) if release else contextlib.nullcontext():
-            outputs = [forward(row.input_ids, row.position_ids, row.labels) for row in rows]
+            outputs = [forward(row) for row in rows]
         logps = scatter(rows, [o.log_probs for o in outputs], batch_size, logits_to_keep)
         if release and logps.requires_grad:
             logps.register_hook(release_free_heap)  # runs when the backward reaches the rows
@@ -252,46 +402,65 @@ class UpdatePacker:
             entropies = scatter(rows, [o.entropy for o in outputs], batch_size, logits_to_keep)
         aux = None
         if forward.router_logits:
-            aux = aux_loss([o.router_logits for row, o in zip(rows, outputs, strict=True) if row.real], forward.config)
+            real = [(row, o) for row, o in zip(rows, outputs, strict=True) if row.real]
+            aux = aux_loss([o.router_logits for _, o in real], [row.weight for row, _ in real], forward.config)
         return logps, entropies, aux
 
-    def _budget(self, lengths: list[int]) -> int:
+    def _budget(self, units: list[Unit], lengths: list[int]) -> int:
+        """`max_packed_tokens`, or by default the largest unit (never more than the padded batch's tokens)."""
         longest = max(lengths)
-        budget = self.max_packed_tokens or longest
-        if longest > budget:
+        if self.max_packed_tokens is None:
+            return max(len(u) for u in units)
+        if longest > self.max_packed_tokens:
             self.once("oversized", "pack_updates: an episode of %d tokens exceeds max_packed_tokens=%d; each such "
-                      "episode gets a row of its own", longest, budget)
-        return budget
+                      "episode gets a row of its own", longest, self.max_packed_tokens)
+        return self.max_packed_tokens
 
-    def _describe(self, rows: list[list[int]], lengths: list[int], shape: torch.Size) -> None:
-        self.once("first", "pack_updates: %d episodes (%d tokens) in %d rows, instead of %d x %d = %d padded",
-                  len(lengths), sum(lengths), len(rows), shape[0], shape[1], shape[0] * shape[1], level=logging.INFO)
+    def _describe(self, rows: list[list[Unit]], lengths: list[int], shape: torch.Size) -> None:
+        packed = sum(len(u) for r in rows for u in r)
+        self.once("first", "pack_updates: %d episodes (%d tokens, %d once shared prefixes are counted once) in %d "
+                  "rows, instead of %d x %d = %d padded", len(lengths), sum(lengths), packed, len(rows), shape[0],
+                  shape[1], shape[0] * shape[1], level=logging.INFO)
 
     def _verified(self, forward, input_ids: torch.Tensor, attention_mask: torch.Tensor) -> bool:
         if forward.key not in self.probed:
-            error = probe(forward, input_ids[attention_mask.bool()])
+            window = getattr(forward.config, "sliding_window", None) or 0
+            error = probe(forward, input_ids[attention_mask.bool()], max(PROBE_TOKENS, window + 8))
             ok = error <= PROBE_TOLERANCE[forward.fp32]
             self.probed[forward.key] = not forward.global_max([int(not ok)])[0]
             if not self.probed[forward.key]:
-                self.once(f"probe:{forward.key}", "pack_updates: in a packed probe row the second document's "
-                          "logprobs moved by %.2e against it alone (attention crossed documents?); this model's "
-                          "updates stay padded", error)
+                self.once(f"probe:{forward.key}", "pack_updates: in a packed probe row an episode's logprobs moved "
+                          "by %.2e against it alone (attention crossed documents?); this model's updates stay "
+                          "padded", error)
         return self.probed[forward.key]
 
 
 @torch.no_grad()
-def probe(forward, tokens: torch.Tensor) -> float:
-    """Max |logprob difference| of a document packed after another vs the same document alone (0 if there are too
-    few tokens to probe). Runs two no-grad forwards; every process runs it at the same call."""
+def probe(forward, tokens: torch.Tensor, n: int = PROBE_TOKENS) -> float:
+    """Max |logprob difference| of episodes packed in one row vs each alone (0 if there are no tokens): a document
+    and, after it, two episodes that share their first `n` tokens (a prefix tree where the model takes one). Runs
+    four no-grad forwards of at most 4n tokens; every process runs it at the same call."""
     if tokens.numel() == 0:
         return 0.0
-    n = min(PROBE_TOKENS, tokens.numel() // 2)
-    if n < 2:
-        n, tokens = 2, tokens[:1].repeat(4)
-    first, second = tokens[:n], tokens[n : 2 * n]
-    positions = torch.arange(n, device=tokens.device)
-    labels = torch.cat([positions.new_tensor([IGNORE]), second[1:]])
-    packed = forward(torch.cat([first, second])[None], torch.cat([positions, positions])[None],
-                     torch.cat([torch.full_like(first, IGNORE), labels])[None])
-    alone = forward(second[None], positions[None], labels[None])
-    return (packed.log_probs[0, n:].float() - alone.log_probs[0].float()).abs().max().item()
+    n = max(2, min(n, tokens.numel() // 4)) if tokens.numel() >= 8 else 2
+    tokens = tokens.repeat(-(-4 * n // tokens.numel()))[: 4 * n]
+    shared, a, b, other = tokens.split(n)
+    seqs = [other, torch.cat([shared, a]), torch.cat([shared, b])]
+    units, _ = make_units(seqs, share=forward.tree)
+    packed = forward(build_row(units, seqs, [0, 0, 0], 0, 1)).log_probs[0]
+    error = 0.0
+    for i, seq in enumerate(seqs):
+        alone = forward(build_row(make_units([seq], False)[0], [seq], [0], 0, 1)).log_probs[0]
+        error = max(error, _probe_diff(units, seqs, i, packed, alone))
+    return error
+
+
+def _probe_diff(units: list[Unit], seqs, i: int, packed: torch.Tensor, alone: torch.Tensor) -> float:
+    """Episode i's token logprobs (tokens 1..n-1) from the packed row's outputs vs from its own row."""
+    offset = 0
+    for unit in units:
+        if i in unit.paths:
+            src = unit.paths[i][:-1] + offset
+            return (packed[src].float() - alone.float()).abs().max().item()
+        offset += len(unit)
+    raise AssertionError(f"episode {i} is in no unit")
