@@ -5,7 +5,7 @@ import itertools
 
 import pytest
 import torch
-from sink_reference import reference_visible
+from sink_reference import reference_attention, reference_visible
 from torch.nn.attention.flex_attention import _ordered_to_dense
 from transformers import GptOssConfig, masking_utils
 from transformers.masking_utils import create_causal_mask, create_sliding_window_causal_mask
@@ -246,3 +246,63 @@ def test_blockwise_plan_agrees_with_block_structure(shape, window, prefix, block
             visited[k0 // bk : -(-k1 // bk)] = True
             full[k0 // bk : -(-k1 // bk)] = is_full
         assert torch.equal(visited, any_vis[i]) and torch.equal(full, all_vis[i]), i
+
+
+def _tree_row():
+    """A prefix-tree row (trainer.packing's layout) of 5 token sequences: 3 share 9 tokens, two of those share 17;
+    one is a prefix of another; one shares nothing. Returns the row's (position, reach) and each sequence's path
+    (row index of each of its tokens)."""
+    from trainer.packing import make_units
+
+    g = torch.Generator().manual_seed(0)
+    ids = lambda n: torch.randint(0, 50, (n,), generator=g)  # noqa: E731
+    root, mid = ids(9), ids(8)
+    seqs = [torch.cat([root, mid, ids(6)]), torch.cat([root, mid, ids(11)]), torch.cat([root, ids(7)]),
+            torch.cat([root, mid]), 100 + ids(13)]
+    units, _ = make_units(seqs, share=True)
+    assert [len(u.members) for u in units] == [4, 1]
+    offsets = [0, len(units[0])]
+    paths = {m: u.paths[m] + o for u, o in zip(units, offsets, strict=True) for m in u.members}
+    position = torch.cat([u.position for u in units])
+    reach = torch.cat([u.reach + o for u, o in zip(units, offsets, strict=True)])
+    return position, reach, paths
+
+
+def _tree_reference(length, position, paths, window, prefix):
+    """Dense [L, L]: q sees kv iff some sequence has both on its path, kv no later, within the window by position
+    (or kv in the prefix) -- from the sequences' paths, not from `reach`."""
+    visible = torch.zeros(length, length, dtype=torch.bool)
+    for path in paths.values():
+        for i, q in enumerate(path.tolist()):
+            for kv in path[: i + 1].tolist():
+                near = window is None or position[q] - position[kv] < window or position[kv] < prefix
+                visible[q, kv] |= bool(near)
+    return visible
+
+
+@pytest.mark.parametrize("window,prefix,block", [(None, 0, 4), (5, 0, 4), (5, 3, 4), (6, 2, 8), (None, 0, 128)])
+def test_prefix_tree_mask_and_blocks_follow_each_sequence(window, prefix, block):
+    from modeling_sinkmoe.masks import prefix_tree_block_mask
+
+    position, reach, paths = _tree_row()
+    length = position.shape[0]
+    want = _tree_reference(length, position, paths, window, prefix)
+    mask = prefix_tree_block_mask(position, reach, window, prefix, block)
+    assert torch.equal(_evaluate(mask.mask_mod, length, length)[0], want)
+    assert mask.shape == (1, 1, length, length)
+    n = -(-length // block)
+    padded = torch.nn.functional.pad(want, (0, n * block - length, 0, n * block - length))
+    tiles = padded.view(n, block, n, block).transpose(1, 2)
+    in_range = torch.nn.functional.pad(torch.ones(length, length, dtype=torch.bool),
+                                       (0, n * block - length, 0, n * block - length)).view(n, block, n, block)
+    any_pair = tiles.flatten(2).any(-1)
+    all_pairs = (tiles | ~in_range.transpose(1, 2)).flatten(2).all(-1) & any_pair
+    visited = mask.to_dense()[0, 0].bool()
+    full = _ordered_to_dense(mask.full_kv_num_blocks, mask.full_kv_indices, n)[0, 0].bool()
+    assert torch.equal(visited & any_pair, any_pair)  # every tile with a visible pair is visited
+    assert not (full & ~all_pairs).any()  # a tile marked full is fully visible
+    if window is not None and block == 4:
+        assert visited.sum() < (torch.ones(n, n).tril() > 0).sum()  # the window and the documents skip tiles
+    q, k, v = (torch.randn(1, h, length, 8, generator=torch.Generator().manual_seed(h)) for h in (4, 2, 2))
+    out, _ = blockwise.blockwise_attention(q, k, v, mask, 8**-0.5)
+    assert (out.double() - reference_attention(q, k, v, want[None, None])).abs().max() < 1e-5
