@@ -11,9 +11,10 @@ bf16 error and rollout/training agreement tables.
 ``--mode grpo`` measures one real ``MultiTurnGRPOTrainer`` step instead (TRL's batch building, logprob passes, loss,
 backward and optimizer step; the trainer's defaults, activation checkpointing included) on synthetic multi-turn
 episodes: ``--episodes`` lists batches, each ``LENxN[+LENxN...]`` (a group of N episodes of LEN tokens per term:
-a quarter prompt, then sampled turns of 64 tokens between observations of 192), handed to the trainer in place of
-its rollout. ``--packing padded packed`` runs each with TRL's padded update and with packed rows
-(``pack_updates``); ``step_s`` is the trainer's ``time/update_s`` (wall), ``cpu_s`` the step's CPU time (less
+a quarter prompt shared by the group, as GRPO's groups share their prompt, then sampled turns of 64 tokens between
+observations of 192), handed to the trainer in place of its rollout. ``--packing padded documents packed`` runs each
+with TRL's padded update, with packed rows of whole episodes (``share_prefixes`` off) and with the default packed
+rows (a group's prompt computed once); ``step_s`` is the trainer's ``time/update_s`` (wall), ``cpu_s`` the step's CPU time (less
 disturbed by other jobs on a shared machine), the peak covers the whole step.
 
     python recipes/memory_benchmark.py --backends eager sink_flex --lengths 1024 2048 4096 8192
@@ -92,7 +93,7 @@ PRESETS = {
     "qwen3-small": qwen3_small,
 }
 BACKENDS = ("eager", "sdpa", "flex_attention", "sink_flex")
-PACKINGS = ("padded", "packed")
+PACKINGS = ("padded", "documents", "packed")
 SAMPLED_TOKENS, OBSERVED_TOKENS = 64, 192  # turn structure of the synthetic GRPO episodes
 
 
@@ -113,7 +114,7 @@ class Point:
     load_avg: float | None = None  # 1-minute load average when the point finished: timings on a busy machine lie
     mode: str = "step"  # step: forward + backward with labels; grpo: one MultiTurnGRPOTrainer step
     episodes: str | None = None  # grpo: the batch, "LENxN[+LENxN...]" (one group of N episodes per term)
-    packing: str | None = None  # grpo: padded (TRL's [B, T] update) | packed (pack_updates)
+    packing: str | None = None  # grpo: padded (TRL's [B, T] update) | documents (no prefix sharing) | packed
     beta: float = 0.0  # grpo: KL coefficient (> 0 adds the reference model's logprob pass)
     tokens: int | None = None  # grpo: real tokens of the batch
     padded_tokens: int | None = None  # grpo: B x T of TRL's padded layout
@@ -225,8 +226,8 @@ def parse_episodes(spec: str) -> list[tuple[int, int]]:
 
 
 def synthetic_episodes(groups: list[tuple[int, int]], vocab: int, seed: int) -> list:
-    """Multi-turn episodes of exactly the given lengths: a quarter prompt, then sampled turns (loss tokens) between
-    observations; rewards differ inside a group, so advantages are not zero."""
+    """Multi-turn episodes of exactly the given lengths: a quarter prompt (one per group), then sampled turns (loss
+    tokens) between observations; rewards differ inside a group, so advantages are not zero."""
     import torch
 
     from trainer import Episode
@@ -234,9 +235,9 @@ def synthetic_episodes(groups: list[tuple[int, int]], vocab: int, seed: int) -> 
     g = torch.Generator().manual_seed(seed)
     episodes = []
     for task, (length, n) in enumerate(groups):
+        prompt = torch.randint(3, vocab, (max(1, length // 4),), generator=g).tolist()
         for j in range(n):
-            e = Episode(row={"task_id": str(task)}, prompt_ids=torch.randint(3, vocab, (max(1, length // 4),),
-                                                                            generator=g).tolist())
+            e = Episode(row={"task_id": str(task)}, prompt_ids=list(prompt))
             turn = 0
             while (left := length - len(e)) > 0:
                 size = min(left, OBSERVED_TOKENS if turn % 2 else SAMPLED_TOKENS)
@@ -288,7 +289,8 @@ def run_grpo_point(point: Point, seed: int, steps: int) -> Point:
         output_dir=f"{tmp}/out", per_device_train_batch_size=len(episodes), num_generations=groups[0][1],
         max_steps=warmup + steps, max_new_tokens_per_turn=SAMPLED_TOKENS, max_episode_tokens=max(max(
             length for length, _ in groups) + 1, SAMPLED_TOKENS + 1), learning_rate=1e-6, beta=point.beta,
-        activation_checkpointing=point.checkpointing, pack_updates=point.packing == "packed", use_cpu=not cuda,
+        activation_checkpointing=point.checkpointing, pack_updates=point.packing != "padded",
+        share_prefixes=point.packing == "packed", use_cpu=not cuda,
         bf16=cuda, report_to=[], save_strategy="no", logging_steps=1, log_episodes_steps=0, disable_tqdm=True,
         seed=seed, shuffle_dataset=False,
     )
@@ -392,7 +394,7 @@ def markdown_grpo(points: list[Point]) -> str:
         by = {(p.episodes, p.backend, p.packing): p for p in group}
         backends = list(dict.fromkeys(p.backend for p in group))
         packings = [k for k in PACKINGS if any(p.packing == k for p in group)]
-        ratio = packings == list(PACKINGS)
+        ratio = "padded" in packings and "packed" in packings
         lines += [f"\n**{preset}** on {device}, one MultiTurnGRPOTrainer step"
                   f"{', activation checkpointing' if checkpointing else ''}{f', beta {beta}' if beta else ''}: "
                   "peak memory GB / update s / CPU s of the step", ""]

@@ -72,22 +72,26 @@ def test_synthetic_episodes():
     long = episodes[2]
     assert long.turns == 3 and long.env_mask[:64] == [1] * 64 and long.env_mask[64:256] == [0] * 192
     assert [e.reward for e in episodes] == [0.0, 1.0, 0.0, 1.0]
+    assert episodes[0].prompt_ids == episodes[1].prompt_ids != episodes[2].prompt_ids == episodes[3].prompt_ids
+    assert episodes[0].completion_ids != episodes[1].completion_ids  # a group shares its prompt, nothing more
 
 
 def test_grpo_mode_runs_a_trainer_step_padded_and_packed(tmp_path):
     points = mb.main(["--mode", "grpo", "--presets", "sinkmoe-small", "--backends", "sink_flex",
                       "--episodes", "48x2+160x2", "--out", str(tmp_path)])
-    assert [(p.packing, p.status) for p in points] == [("padded", "ok"), ("packed", "ok")]
-    padded, packed = points
-    assert padded.tokens == packed.tokens == 2 * 48 + 2 * 160
+    assert [(p.packing, p.status) for p in points] == [("padded", "ok"), ("documents", "ok"), ("packed", "ok")]
+    padded, documents, packed = points
+    assert padded.tokens == documents.tokens == packed.tokens == 2 * 48 + 2 * 160
     assert padded.padded_tokens == 4 * (40 + 120)  # longest prompt + longest completion, per episode
-    assert padded.rows is None and packed.rows == 3  # 160 | 160 | 48 + 48
+    assert padded.rows is None and documents.rows == 3  # 160 | 160 | 48 + 48
+    assert packed.rows == 2  # 39 + 2 x 121 | 11 + 2 x 37: each group's prompt once (its last token per episode)
     assert all(p.checkpointing and p.peak_gb > 0 and p.step_s > 0 and p.cpu_s > 0 for p in points)
     rows = json.loads((tmp_path / "memory_benchmark.json").read_text())
-    assert [r["packing"] for r in rows] == ["padded", "packed"] and rows[0]["mode"] == "grpo"
+    assert [r["packing"] for r in rows] == ["padded", "documents", "packed"] and rows[0]["mode"] == "grpo"
     table = (tmp_path / "memory_benchmark.md").read_text()
     assert "one MultiTurnGRPOTrainer step, activation checkpointing" in table
-    header = "| episodes | tokens (padded layout) | sink_flex padded | sink_flex packed | sink_flex packed/padded |"
+    header = ("| episodes | tokens (padded layout) | sink_flex padded | sink_flex documents | sink_flex packed | "
+              "sink_flex packed/padded |")
     assert header in table
     assert "| 48x2 + 160x2 | 416 (640) |" in table
     assert (tmp_path / "memory_benchmark.png").read_bytes()[:4] == b"\x89PNG"

@@ -323,6 +323,9 @@ def test_unsupported_attention_and_holes_fall_back(checkpoints, tmp_path, monkey
 
 def test_pack_updates_switch(checkpoints, tmp_path):
     assert _trainer(checkpoints[0], tmp_path, pack_updates=False).update_packer is None
+    trainer = _trainer(checkpoints[0], tmp_path / "plain", share_prefixes=False)
+    _update(trainer, _shared_episodes(), trainer.update_packer)
+    assert trainer.update_packer.last_rows == [[2], [1], [0], [3]]  # whole episodes, longest first, nothing shared
     trainer = _trainer(checkpoints[0], tmp_path / "on", max_packed_tokens=4096)
     assert trainer.update_packer.max_packed_tokens == 4096
 

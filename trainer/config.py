@@ -75,12 +75,20 @@ class MultiTurnGRPOConfig(GRPOConfig):
             "otherwise the update stays padded, with one log line."
         },
     )
+    share_prefixes: bool = field(
+        default=True,
+        metadata={
+            "help": "With pack_updates and an attention that takes a prefix-tree mask (sink_flex): episodes sharing "
+            "a prefix (a group's prompt, a system prompt every task has) are laid out as one prefix tree, so the "
+            "shared tokens are computed once in the forward and backward; exact (trainer/packing.py)."
+        },
+    )
     max_packed_tokens: int | None = field(
         default=None,
         metadata={
-            "help": "Token budget of one packed row. None: the longest episode of the batch, so no row is longer than "
-            "TRL's padded rows and long episodes keep rows of their own (sink_flex visits every causal tile of a "
-            "row holding several episodes). An episode longer than the budget gets a row of its own."
+            "help": "Token budget of one packed row. None: the largest prefix tree (without share_prefixes: the "
+            "longest episode), never more tokens than TRL's padded batch. A prefix tree over budget is split "
+            "into trees of fewer episodes; an episode longer than the budget gets a row of its own."
         },
     )
     success_threshold: float = field(

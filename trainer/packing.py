@@ -343,10 +343,10 @@ class UpdatePacker:
     processes).
     """
 
-    def __init__(self, max_packed_tokens: int | None = None):
+    def __init__(self, max_packed_tokens: int | None = None, share_prefixes: bool = True):
         if max_packed_tokens is not None and max_packed_tokens < 1:
             raise ValueError(f"max_packed_tokens must be >= 1 or None, got {max_packed_tokens}")
-        self.max_packed_tokens = max_packed_tokens
+        self.max_packed_tokens, self.share_prefixes = max_packed_tokens, share_prefixes
         self.probed: dict[int, bool] = {}
         self._said: set[str] = set()
         self.last_rows: list[list[int]] = []  # the latest plan (tests and benchmarks read it)
@@ -369,7 +369,7 @@ class UpdatePacker:
         if spans is not None:
             starts, lengths = spans
             seqs = [input_ids[i, s : s + n] for i, (s, n) in enumerate(zip(starts, lengths, strict=True))]
-            units, lcp = make_units(seqs, share=forward.tree)
+            units, lcp = make_units(seqs, share=forward.tree and self.share_prefixes)
             if units:
                 budget = self._budget(units, lengths)
                 units = split_units(units, seqs, lcp, budget)

@@ -136,7 +136,7 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
                                       min_prompt_tokens=args.kv_cache_min_prompt_tokens)
         self.rollout_worker = RolloutWorker(self.env_factory, self.renderer, generate, args, self.accelerator,
                                             first_env=first_env)
-        self.update_packer = UpdatePacker(args.max_packed_tokens) if args.pack_updates else None
+        self.update_packer = UpdatePacker(args.max_packed_tokens, args.share_prefixes) if args.pack_updates else None
         self.episode_metrics = EpisodeMetrics(self.accelerator, args.success_threshold, args.reward_window)
         self.episodes_path = Path(args.output_dir) / EPISODES_FILE
         self.last_episodes: list[Episode] = []
