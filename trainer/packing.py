@@ -15,8 +15,8 @@ token; episodes always have a prompt). The MoE load-balancing loss, when TRL ask
 router logits of all rows together, which are exactly the real tokens TRL's attention-masked version counts.
 
 Where packing is exact: attention implementations that turn restarting positions into a document mask or varlen
-kernels (`PACKED_ATTENTION`), confirmed once per model by a probe (a row of two documents must give the second one
-the logprobs it has alone). Anything else keeps TRL's padded forward, with one log line. Every process makes the
+kernels (`PACKED_ATTENTION`), confirmed once per model by a probe (a row holding a document and a two-episode
+prefix tree must give every episode the logprobs it has alone). Anything else keeps TRL's padded forward, with one log line. Every process makes the
 same number of forward calls (rows are topped up with 2-token dummy rows that score nothing), since FSDP/ZeRO-3
 forwards are collective and DDP broadcasts buffers in forward.
 
