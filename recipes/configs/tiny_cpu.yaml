@@ -23,8 +23,8 @@ use_cpu: true
 bf16: false
 gradient_checkpointing: false      # tiny model: recomputing activations costs more time than the memory it saves
 seed: 0
-max_steps: 28
-learning_rate: 1.5e-4
+max_steps: 16
+learning_rate: 1.0e-4
 lr_scheduler_type: constant
 per_device_train_batch_size: 8
 gradient_accumulation_steps: 1
@@ -36,7 +36,7 @@ temperature: 1.0
 logging_steps: 1
 eval_strategy: steps
 eval_on_start: true
-eval_steps: 28
+eval_steps: 16
 save_strategy: steps
 save_steps: 8
 log_episodes_steps: 1
