@@ -274,8 +274,9 @@ def build_row(units: list[Unit], seqs: Sequence[torch.Tensor], starts: list[int]
               logits_to_keep: int) -> Row:
     """Concatenate `units`; each episode's token t (t >= 1, in a completion column `starts[i] + t`) is scored by
     the output at its token t - 1 on its own path."""
-    src, dst, targets, offset = [], [], [], 0
+    src, dst, targets, reach, offset = [], [], [], [], 0
     for unit in units:
+        reach.append(unit.reach + offset)
         for m in unit.members:
             t = torch.arange(1, seqs[m].shape[0], device=unit.ids.device)
             t = t[starts[m] + t >= prompt_width]
@@ -289,11 +290,9 @@ def build_row(units: list[Unit], seqs: Sequence[torch.Tensor], starts: list[int]
         raise RuntimeError("pack_updates: a packed row's labels do not follow its episodes (a layout bug)")
     labels = torch.full_like(ids, IGNORE)
     labels[src + 1] = targets
-    ends = torch.tensor([0] + [len(u) for u in units[:-1]], device=ids.device).cumsum(0)
-    reach = torch.cat([u.reach + e for u, e in zip(units, ends.tolist(), strict=True)])
     position = torch.cat([u.position for u in units])
     weight = torch.cat([u.weight for u in units])
-    return Row(ids[None], position[None], labels[None], reach, weight, src, torch.cat(dst))
+    return Row(ids[None], position[None], labels[None], torch.cat(reach), weight, src, torch.cat(dst))
 
 
 def dummy_row(input_ids: torch.Tensor) -> Row:
@@ -447,20 +446,12 @@ def probe(forward, tokens: torch.Tensor, n: int = PROBE_TOKENS) -> float:
     shared, a, b, other = tokens.split(n)
     seqs = [other, torch.cat([shared, a]), torch.cat([shared, b])]
     units, _ = make_units(seqs, share=forward.tree)
-    packed = forward(build_row(units, seqs, [0, 0, 0], 0, 1)).log_probs[0]
-    error = 0.0
-    for i, seq in enumerate(seqs):
-        alone = forward(build_row(make_units([seq], False)[0], [seq], [0], 0, 1)).log_probs[0]
-        error = max(error, _probe_diff(units, seqs, i, packed, alone))
-    return error
+    width = max(seq.shape[0] for seq in seqs)  # every token a "completion" column: scatter lays out each episode
 
+    def logps(units_, seqs_):
+        row = build_row(units_, seqs_, [0] * len(seqs_), 0, width)
+        return scatter([row], [forward(row).log_probs], len(seqs_), width)
 
-def _probe_diff(units: list[Unit], seqs, i: int, packed: torch.Tensor, alone: torch.Tensor) -> float:
-    """Episode i's token logprobs (tokens 1..n-1) from the packed row's outputs vs from its own row."""
-    offset = 0
-    for unit in units:
-        if i in unit.paths:
-            src = unit.paths[i][:-1] + offset
-            return (packed[src].float() - alone.float()).abs().max().item()
-        offset += len(unit)
-    raise AssertionError(f"episode {i} is in no unit")
+    packed = logps(units, seqs)
+    alone = [logps(make_units([seq], False)[0], [seq])[0] for seq in seqs]
+    return max((packed[i].float() - a.float()).abs().max().item() for i, a in enumerate(alone))
