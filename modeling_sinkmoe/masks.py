@@ -39,6 +39,7 @@ __all__ = [
     "prefix_tree_block_mask",
     "prefix_tree_mask",
     "prefix_mask",
+    "real_spans",
     "recognize_mask_function",
     "sliding_window_mask",
     "visible_prefix_overlay",
@@ -94,6 +95,20 @@ def offset_mask(mask_mod: MaskMod, q_offset: int, kv_offset: int) -> MaskMod:
         return mask_mod(b, h, q_idx + q_offset, kv_idx + kv_offset)
 
     return shifted
+
+
+def real_spans(mask: torch.Tensor) -> tuple[list[int], list[int]] | None:
+    """`(starts, lengths)` of each row's real tokens in a `[B, L]` padding mask (nonzero = real), or None when some
+    row's real tokens are not contiguous."""
+    width = mask.shape[1]
+    real = mask.bool()
+    index = torch.arange(width, device=real.device)
+    start = torch.where(real, index, width).amin(1)
+    end = torch.where(real, index + 1, 0).amax(1)
+    lengths = real.sum(1)
+    if not bool((lengths == (end - start).clamp_min(0)).all()):
+        return None
+    return torch.where(lengths > 0, start, 0).tolist(), lengths.tolist()
 
 
 def structure_mask(window: int | None, prefix: int) -> MaskMod:

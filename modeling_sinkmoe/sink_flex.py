@@ -32,7 +32,7 @@ from transformers.masking_utils import bidirectional_mask_function, causal_mask_
 
 from . import flex_cuda
 from .blockwise import blockwise_attention
-from .masks import SinkFlexMask, offset_mask, recognize_mask_function
+from .masks import SinkFlexMask, offset_mask, real_spans, recognize_mask_function
 
 KERNEL_ENV = "SINK_FLEX_KERNEL"
 KERNELS = ("auto", "flex", "blockwise")
@@ -87,11 +87,10 @@ def _kernel_choice(module: torch.nn.Module) -> str:
     return os.environ.get(KERNEL_ENV) or getattr(getattr(module, "config", None), "sink_flex_kernel", None) or "auto"
 
 
-def _select_kernel(module: torch.nn.Module, query: torch.Tensor, needs_grad: bool) -> str:
+def _select_kernel(choice: str, query: torch.Tensor, needs_grad: bool) -> str:
     device = query.device.type
     if device not in SUPPORTED_DEVICES:
         raise ValueError(f"sink_flex: unsupported device {query.device} (supported: {', '.join(SUPPORTED_DEVICES)})")
-    choice = _kernel_choice(module)
     if choice not in KERNELS:
         raise ValueError(
             f"sink_flex: unknown kernel {choice!r} from {KERNEL_ENV} / config.sink_flex_kernel, use {KERNELS}"
@@ -139,10 +138,8 @@ def _plain_causal_rows(mask, query, key) -> list[tuple[int, int]] | None:
     if mask.padding is None:
         return [(0, kv_len)] * query.shape[0]
     if "causal_rows" not in mask.cache:  # one host sync per mask (not per layer)
-        real = mask.padding.to(torch.int32).cpu()
-        rows = [(s, s + c) for s, c in zip(real.argmax(1).tolist(), real.sum(1).tolist(), strict=True)]
-        contiguous = all(bool(real[b, s:e].all()) for b, (s, e) in enumerate(rows))
-        mask.cache["causal_rows"] = rows if contiguous else None
+        spans = real_spans(mask.padding)
+        mask.cache["causal_rows"] = None if spans is None else [(s, s + n) for s, n in zip(*spans, strict=True)]
     return mask.cache["causal_rows"]
 
 
@@ -195,9 +192,10 @@ def sink_flex_attention_forward(
     scale = query.shape[-1] ** -0.5 if scaling is None else scaling
     mask = _as_mask(attention_mask, module, query, key, sliding_window)
     needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (query, key, value, s_aux))
-    kernel = _select_kernel(module, query, needs_grad)
+    choice = _kernel_choice(module)
+    kernel = _select_kernel(choice, query, needs_grad)
 
-    fused = s_aux is None and _kernel_choice(module) == "auto"  # a forced kernel runs as forced
+    fused = s_aux is None and choice == "auto"  # a forced kernel runs as forced
     if fused and (rows := _plain_causal_rows(mask, query, key)) is not None:
         return _sdpa_causal(query, key, value, rows, scale).transpose(1, 2).contiguous(), None
     if kernel == "flex" and not isinstance(mask, torch.Tensor):

@@ -29,7 +29,6 @@ def _time(fn, repeats: int) -> float:
 
 def point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: int, seed: int = 0) -> dict:
     from modeling_sinkmoe import sink_flex
-    from modeling_sinkmoe.masks import SinkFlexMask
 
     g = torch.Generator().manual_seed(seed)
     q, k, v = (torch.randn(1, h, length, head_dim, generator=g).requires_grad_() for h in (heads, kv_heads, kv_heads))
@@ -37,8 +36,8 @@ def point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: int, s
     scale = head_dim**-0.5
 
     def ours(s_aux):
-        mask = SinkFlexMask(1, length, length, 0, 0, None, 0, None, None)
-        out, _ = sink_flex.sink_flex_attention_forward(torch.nn.Module(), q, k, v, mask, scaling=scale, s_aux=s_aux)
+        # no mask: causal over the whole row, the mask a model builds for an unpadded batch
+        out, _ = sink_flex.sink_flex_attention_forward(torch.nn.Module(), q, k, v, None, scaling=scale, s_aux=s_aux)
         out.square().sum().backward()
 
     def sdpa():

@@ -20,10 +20,7 @@ import argparse
 import importlib.metadata
 import importlib.util
 import json
-import os
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -74,7 +71,7 @@ def convert(gguf_file: Path, output_dir: Path) -> Path:
         tokenizer.save_pretrained(folder)
         (folder / SOURCE_FILE).write_text(json.dumps(source, indent=2) + "\n", encoding="utf-8")
 
-    return write_folder_atomic(Path(output_dir), write)
+    return ru.write_folder_atomic(Path(output_dir), write)
 
 
 def load_gguf(gguf_file: Path):
@@ -120,30 +117,6 @@ def load_gguf(gguf_file: Path):
     source = {"gguf_file": name, "architecture": arch, "transformers": transformers.__version__,
               "package": _package_version(), "parameters": sum(p.numel() for p in model.parameters())}
     return model, tokenizer, source
-
-
-def write_folder_atomic(path: Path, write) -> Path:
-    """Run `write(folder)` on a temporary folder beside `path`, mark it complete and rename it to `path`.
-
-    An interruption leaves `path` as it was and removes the temporary folder. If another process finished the same
-    folder first, its copy is kept.
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}."))
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp's 0700 would hide a shared cache folder from other users
-    try:
-        write(tmp)
-        (tmp / ru.COMPLETE_MARKER).touch()
-        try:
-            os.replace(tmp, path)
-        except OSError:
-            if not (path / ru.COMPLETE_MARKER).exists():
-                raise
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return path
 
 
 def _package_version() -> str | None:

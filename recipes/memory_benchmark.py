@@ -264,6 +264,8 @@ class _NoEnv:
 
 def run_grpo_point(point: Point, seed: int, steps: int) -> Point:
     """One MultiTurnGRPOTrainer step (after a warm-up step on CUDA) on synthetic episodes; peak memory of the step."""
+    import atexit
+    import shutil
     import tempfile
 
     import torch
@@ -279,6 +281,7 @@ def run_grpo_point(point: Point, seed: int, steps: int) -> Point:
     episodes = synthetic_episodes(groups, len(tokenizer), seed)
     cuda, warmup = point.device == "cuda", int(point.device == "cuda")
     memory, tmp = _Memory(point.device), tempfile.mkdtemp(prefix="grpo-bench-")
+    atexit.register(shutil.rmtree, tmp, True)  # the saved preset and the trainer's output (each point is a process)
     torch.manual_seed(seed)
     kwargs = {"experts_implementation": point.experts} if point.experts else {}
     dtype = torch.bfloat16 if cuda else torch.float32
@@ -313,14 +316,15 @@ def run_grpo_point(point: Point, seed: int, steps: int) -> Point:
     trainer.train()
     update_s = [e["time/update_s"] for e in trainer.state.log_history if "time/update_s" in e][warmup:]
     packer = trainer.update_packer
+    tokens, step_s = sum(len(e) for e in episodes), statistics.median(update_s)
     return dataclasses.replace(
         point,
         peak_gb=round(memory.peak(), 3), baseline_gb=round(measured["baseline"], 3),
-        step_s=round(statistics.median(update_s), 3), tokens=sum(len(e) for e in episodes),
+        step_s=round(step_s, 3), tokens=tokens,
         padded_tokens=len(episodes) * (max(len(e.prompt_ids) for e in episodes) +
                                        max(len(e.completion_ids) for e in episodes)),
         rows=len(packer.last_rows) if packer is not None and packer.last_rows else None,
-        tokens_per_s=round(sum(len(e) for e in episodes) / statistics.median(update_s), 1),
+        tokens_per_s=round(tokens / step_s, 1),
         load_avg=round(os.getloadavg()[0], 2), cpu_s=round(statistics.median(measured["cpu"]), 3),
     )
 
@@ -488,11 +492,12 @@ def plan_grpo(args) -> list[Point]:
         limit = PRESETS[preset]().max_position_embeddings
         for spec in specs:
             groups = parse_episodes(spec)
-            if max(n for n, _ in groups) > limit:
+            longest = max(n for n, _ in groups)
+            if longest > limit:
                 raise SystemExit(f"error: {preset} reaches {limit} positions; --episodes {spec} asks for more")
             for backend in args.backends:
                 for packing in args.packing:
-                    points.append(Point(preset, backend, max(n for n, _ in groups), sum(k for _, k in groups),
+                    points.append(Point(preset, backend, longest, sum(k for _, k in groups),
                                         args.device, checkpointing, args.experts, mode="grpo", episodes=spec,
                                         packing=packing, beta=args.beta,
                                         status=unsupported(preset, backend) or "ok"))

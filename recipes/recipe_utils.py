@@ -39,19 +39,40 @@ def cache_dir() -> Path:
     return Path(root).expanduser()
 
 
+def write_folder_atomic(path: Path, write) -> Path:
+    """Run `write(folder)` on a temporary folder beside `path`, mark it complete and rename it to `path` (an
+    incomplete folder already there is replaced).
+
+    An interruption leaves `path` as it was and removes the temporary folder. If another process finished the same
+    folder first, its copy is kept.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}."))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp's 0700 would hide a shared cache folder from other users
+    try:
+        write(tmp)
+        (tmp / COMPLETE_MARKER).touch()
+        if not (path / COMPLETE_MARKER).exists():
+            shutil.rmtree(path, ignore_errors=True)
+        try:
+            os.replace(tmp, path)
+        except OSError:
+            if not (path / COMPLETE_MARKER).exists():
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return path
+
+
 def default_tiny_checkpoint(size: str = "tiny") -> Path:
     """A random-init SinkMoe checkpoint of `size` in the cache folder, built offline the first time (seconds)."""
     from modeling_sinkmoe.tiny import build_tiny_checkpoint
 
-    root = cache_dir()
-    path = root / ("tiny-sinkmoe" if size == "tiny" else f"{size}-sinkmoe")
+    path = cache_dir() / ("tiny-sinkmoe" if size == "tiny" else f"{size}-sinkmoe")
     if not (path / COMPLETE_MARKER).exists():
-        root.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(dir=root))
-        build_tiny_checkpoint(tmp, size=size)
-        (tmp / COMPLETE_MARKER).touch()
-        shutil.rmtree(path, ignore_errors=True)
-        os.replace(tmp, path)
+        write_folder_atomic(path, lambda folder: build_tiny_checkpoint(folder, size=size))
     return path
 
 
@@ -106,20 +127,12 @@ def default_warm_start_checkpoint(config: Path = WARM_START_CONFIG) -> Path:
     import sft_warmstart
 
     text = Path(config).read_text(encoding="utf-8")
-    root = cache_dir()
-    path = root / f"warm-sinkmoe-{hashlib.sha256(text.encode()).hexdigest()[:12]}"
+    path = cache_dir() / f"warm-sinkmoe-{hashlib.sha256(text.encode()).hexdigest()[:12]}"
     if not (path / COMPLETE_MARKER).exists():
         print(f"building the warm-start checkpoint (first use, a few minutes): {config.name} -> {path}", flush=True)
-        root.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(dir=root, prefix=".warm-"))
-        try:
-            sft_warmstart.main(["--config", str(config), "--output_dir", str(tmp), "--overwrite_output_dir", "true",
-                                "--disable_tqdm", "true"])
-            (tmp / COMPLETE_MARKER).touch()
-            shutil.rmtree(path, ignore_errors=True)
-            os.replace(tmp, path)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
+        write_folder_atomic(path, lambda folder: sft_warmstart.main([
+            "--config", str(config), "--output_dir", str(folder), "--overwrite_output_dir", "true",
+            "--disable_tqdm", "true"]))
     return path
 
 

@@ -47,6 +47,8 @@ import torch
 from transformers.modeling_layers import GradientCheckpointingLayer
 from transformers.models.mixtral.modeling_mixtral import load_balancing_loss_func
 
+from modeling_sinkmoe.masks import real_spans
+
 logger = logging.getLogger(__name__)
 
 IGNORE = -100
@@ -123,19 +125,6 @@ def plan_rows(lengths: Sequence[int], budget: int) -> list[list[int]]:
             rows[fits].append(i)
             room[fits] -= lengths[i]
     return rows
-
-
-def real_spans(attention_mask: torch.Tensor) -> tuple[list[int], list[int]] | None:
-    """`(starts, lengths)` of each row's real tokens, or None when some row's real tokens are not contiguous."""
-    width = attention_mask.shape[1]
-    real = attention_mask.bool()
-    index = torch.arange(width, device=real.device)
-    start = torch.where(real, index, width).amin(1)
-    end = torch.where(real, index + 1, 0).amax(1)
-    lengths = real.sum(1)
-    if not bool((lengths == (end - start).clamp_min(0)).all()):
-        return None
-    return torch.where(lengths > 0, start, 0).tolist(), lengths.tolist()
 
 
 @dataclass
