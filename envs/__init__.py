@@ -5,6 +5,7 @@
 - ``SinkFlex/Tau2Retail-v0``  -> ``Tau2Env(domain="retail", split="train", user="scripted")``
 - ``SinkFlex/Tau2Airline-v0`` -> ``Tau2Env(domain="airline", split="train", user="scripted")``
 - ``SinkFlex/Tau2Mock-v0``    -> ``Tau2Env(domain="mock", split="base", user="scripted")``
+- ``SinkFlex/Tau2Telecom-v0`` -> ``Tau2Env(domain="telecom", split="train", user="scripted")`` (the user acts too)
 - ``SinkFlex/ToyTool-v0``     -> ``ToyToolEnv()`` (no tau2; for learning tests)
 
 Public API: ``Tau2Env``, ``ToyToolEnv``, ``load_tasks``, ``toy_tasks``, ``OracleAgent``, ``make_user`` and the
@@ -45,6 +46,7 @@ ENV_IDS = {
     "SinkFlex/Tau2Retail-v0": ("envs.tau2_env:Tau2Env", {"domain": "retail", "split": "train", "user": "scripted"}),
     "SinkFlex/Tau2Airline-v0": ("envs.tau2_env:Tau2Env", {"domain": "airline", "split": "train", "user": "scripted"}),
     "SinkFlex/Tau2Mock-v0": ("envs.tau2_env:Tau2Env", {"domain": "mock", "split": "base", "user": "scripted"}),
+    "SinkFlex/Tau2Telecom-v0": ("envs.tau2_env:Tau2Env", {"domain": "telecom", "split": "train", "user": "scripted"}),
     "SinkFlex/ToyTool-v0": ("envs.toy:ToyToolEnv", {}),
 }
 

@@ -1,8 +1,9 @@
 """A scripted agent that solves a tau2 task from its gold actions: a test fixture and a sanity baseline.
 
 It asks the user to identify themselves, runs the gold tool calls in order on the real environment (asking
-for confirmation before each write, as tau2's policies require), and ends with a message that states the
-task's ``communicate_info`` and tau2's stop token. It reads nothing from the observations: it shows what a
+for confirmation before each write, as tau2's policies require; in telecom, asking the user to perform each
+gold user action on their phone, by tool name and arguments), and ends with a message that states the task's
+``communicate_info`` and tau2's stop token. It reads nothing from the observations: it shows what a
 perfect agent scores, not how to find the gold actions.
 """
 
@@ -18,6 +19,7 @@ from tau2.user.base import STOP
 from envs.tasks import domain_data
 
 IDENTIFY = "Before I can help, could you please tell me your name and zip code, or your email, so I can verify your identity?"
+IDENTIFY_BY_PHONE = "Before I can help, could you please tell me your name and phone number so I can find your account?"
 
 
 class OracleAgent:
@@ -27,7 +29,8 @@ class OracleAgent:
         # Structured tau2 scenarios name their domain; free-text ones (mock) need ``domain`` passed.
         domain = domain or getattr(task.user_scenario.instructions, "domain", None) or "retail"
         self.task = task
-        self._plan = _plan(task, domain_data(domain).tool_types)
+        data = domain_data(domain)
+        self._plan = _plan(task, data.tool_types, data.has_user_tools)
         self._step = 0
 
     def act(self, observation: list[dict] | None = None, info: dict | None = None) -> dict:
@@ -48,17 +51,25 @@ def final_message(task: Task) -> str:
     return f"Your request has been handled.{summary} {STOP}"
 
 
-def _plan(task: Task, tool_types: dict[str, ToolType]) -> list[dict]:
+def _plan(task: Task, tool_types: dict[str, ToolType], user_acts: bool) -> list[dict]:
     criteria = task.evaluation_criteria
     actions = (criteria.actions or []) if criteria is not None else []
-    plan = [_text(IDENTIFY)]
-    for i, action in enumerate(a for a in actions if a.requestor == "assistant"):
+    plan = [_text(IDENTIFY_BY_PHONE if user_acts else IDENTIFY)]
+    for i, action in enumerate(actions):
+        if action.requestor == "user":
+            plan.append(_text(user_request(action.name, action.arguments)))
+            continue
         if tool_types.get(action.name) is ToolType.WRITE:
             plan.append(_text(f"I am going to run {action.name} with {json.dumps(action.arguments)}. "
                               "Do you confirm (yes/no)?"))
         plan.append(_call(f"oracle_{i}", action.name, action.arguments))
     plan.append(_text(final_message(task)))
     return plan
+
+
+def user_request(name: str, arguments: dict) -> str:
+    """Asking the user to run one of their tools, in the form ``envs.users.ScriptedUser`` acts on."""
+    return f"Please do this on your phone: {name} with {json.dumps(arguments)}. Then tell me what you see."
 
 
 def _text(content: str) -> dict:

@@ -100,14 +100,15 @@ class ParsedAction:
         return bool(self.content and self.content.strip())
 
 
-def parse_action(action: Any, call_id_prefix: str) -> ParsedAction:
-    """Normalize an action; tool calls without an id get ``f"{call_id_prefix}_{i}"`` so replays are deterministic."""
+def parse_action(action: Any, call_id_prefix: str, role: str = "assistant") -> ParsedAction:
+    """Normalize an action (or, with ``role="user"``, a user simulator's reply); tool calls without an id get
+    ``f"{call_id_prefix}_{i}"`` so replays are deterministic."""
     if isinstance(action, str):
-        action = {"role": "assistant", "content": action}
+        action = {"role": role, "content": action}
     if not isinstance(action, dict):
-        return ParsedAction(None, [], f"Error: an action must be a str or an assistant message dict, got {type(action).__name__}.")
-    if action.get("role", "assistant") != "assistant":
-        return ParsedAction(None, [], f"Error: the action's role must be 'assistant', got {action.get('role')!r}.")
+        return ParsedAction(None, [], f"Error: an action must be a str or an {role} message dict, got {type(action).__name__}.")
+    if action.get("role", role) != role:
+        return ParsedAction(None, [], f"Error: the action's role must be {role!r}, got {action.get('role')!r}.")
     content = action.get("content")
     if content is not None and not isinstance(content, str):
         return ParsedAction(None, [], f"Error: message content must be a string or null, got {type(content).__name__}.")

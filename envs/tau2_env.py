@@ -1,9 +1,10 @@
-"""``Tau2Env``: a tau2-bench domain (retail, airline, mock) as a dual-control Gymnasium environment.
+"""``Tau2Env``: a tau2-bench domain (retail, airline, mock, telecom) as a dual-control Gymnasium environment.
 
 One episode is one tau2 task: the agent talks to a user simulator and calls the domain's real tools on its
-own fresh copy of the domain DB; at the end tau2's own evaluator (``evaluate_simulation`` with
-``EvaluationType.ALL``) grades the recorded tau2 trajectory. The env does not generate agent turns, render,
-or support tasks that need user-side tools (telecom) or start mid-conversation.
+own fresh copy of the domain DB; in telecom the user also acts, through tau2's user-side tools on its own
+device state. At the end tau2's own evaluator (``evaluate_simulation`` with ``EvaluationType.ALL``) grades the
+recorded tau2 trajectory, user tool calls and environment assertions included. The env does not generate agent
+turns, render, or support tasks that start mid-conversation.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from tau2.utils.utils import get_now
 from envs.spaces import AssistantAction, ChatMessages, ParsedAction, ToolCallRequest, parse_action, tool_message
 from envs.tasks import domain_data, fresh_environment, get_task, grading_domain, split_ids
 from envs.tool_exec import run_tool_call
-from envs.users import GREETING, UserSimulator, make_user
+from envs.users import GREETING, UserSimulator, UserSimulatorError, make_user
 
 # Our termination reasons, and the tau2 reason each is graded under (tau2 folds all user tokens into USER_STOP
 # and grades anything but an agent or user stop as 0).
@@ -37,6 +38,7 @@ TERMINATION_REASONS = {
     "max_turns": TerminationReason.MAX_STEPS,
 }
 _USER_TOKENS = ((STOP, "user_stop"), (TRANSFER, "user_transfer"), (OUT_OF_SCOPE, "user_out_of_scope"))
+COUNTERS = ("turns", "tool_calls", "invalid_actions", "tool_errors", "user_tool_calls", "user_tool_errors")
 
 
 class Tau2Env(gym.Env):
@@ -49,19 +51,26 @@ class Tau2Env(gym.Env):
         user: ``"scripted"``, ``"hf"``, ``"openai"`` or a ``UserSimulator`` instance; ``user_kwargs`` go to it.
         max_turns: agent actions per episode; the episode is truncated (reward 0, as tau2's max steps) after it.
         tool_timeout_s: time limit of a tool call that has to run isolated (see ``envs.tool_exec``).
+        max_user_tool_calls: user tool calls per user turn (telecom); a reply that would go past it is not run,
+            and its text (or "...") goes to the agent.
 
     Observations, actions and ``info`` follow the "Environment protocol" of the design doc: counters
-    ``turns``, ``tool_calls``, ``invalid_actions`` and ``tool_errors`` in every ``info``; on the final step
-    ``termination_reason`` (a key of ``TERMINATION_REASONS``) and ``reward_info`` (tau2's ``RewardInfo``).
+    ``turns``, ``tool_calls``, ``invalid_actions``, ``tool_errors``, ``user_tool_calls`` and ``user_tool_errors``
+    in every ``info``; on the final step ``termination_reason`` (a key of ``TERMINATION_REASONS``) and
+    ``reward_info`` (tau2's ``RewardInfo``). The agent sees the user's text only, never its tool calls or
+    their results, as in tau2.
     """
 
     metadata = {"render_modes": []}
 
     def __init__(self, domain: str = "retail", split: str = "train", user: str | UserSimulator = "scripted",
-                 max_turns: int = 40, tool_timeout_s: float = 2.0, **user_kwargs: Any):
+                 max_turns: int = 40, tool_timeout_s: float = 2.0, max_user_tool_calls: int = 10, **user_kwargs: Any):
         if max_turns < 1:
             raise ValueError(f"max_turns must be >= 1, got {max_turns}")
+        if max_user_tool_calls < 0:
+            raise ValueError(f"max_user_tool_calls must be >= 0, got {max_user_tool_calls}")
         self.domain, self.split, self.max_turns, self.tool_timeout_s = domain, split, max_turns, tool_timeout_s
+        self.max_user_tool_calls = max_user_tool_calls
         self._data = domain_data(domain)
         self._task_ids = split_ids(domain, split)
         self._grading_domain = grading_domain(domain)
@@ -86,11 +95,12 @@ class Tau2Env(gym.Env):
         initial = self.task.initial_state
         if initial is not None:
             self._environment.set_state(initial.initialization_data, initial.initialization_actions, [])
-        first = self.user.reset(self.task, self.np_random)
-        self._dialogue = [{"role": "assistant", "content": GREETING}, {"role": "user", "content": first}]
-        self._trajectory = [AssistantMessage(role="assistant", content=GREETING), UserMessage(role="user", content=first)]
-        self._counts = dict.fromkeys(("turns", "tool_calls", "invalid_actions", "tool_errors"), 0)
+        self._dialogue = [{"role": "assistant", "content": GREETING}]
+        self._trajectory = [AssistantMessage(role="assistant", content=GREETING)]
+        self._counts = dict.fromkeys(COUNTERS, 0)
         self._start_time, self._start = get_now(), time.perf_counter()
+        self.user.tools = self._data.user_tools
+        first = self._user_turn(self.user.reset(self.task, self.np_random))
         self._done = False
         observation = [{"role": "system", "content": self._data.system_prompt}, {"role": "user", "content": first}]
         return observation, self._info()
@@ -124,14 +134,59 @@ class Tau2Env(gym.Env):
             return [], "agent_stop"
         self._dialogue.append({"role": "assistant", "content": content})
         try:
-            reply = self.user.respond([dict(m) for m in self._dialogue]).strip() or "..."
+            reply = self._user_turn(self.user.respond(self._user_view()))
         except Exception:  # e.g. UserSimulatorError: the episode cannot go on consistently
             self._done = True
             raise
-        self._dialogue.append({"role": "user", "content": reply})
-        self._trajectory.append(UserMessage(role="user", content=reply))
         reason = next((name for token, name in _USER_TOKENS if token in reply), None)
         return [{"role": "user", "content": reply}], reason
+
+    def _user_view(self) -> list[dict]:
+        return [dict(m) for m in self._dialogue]
+
+    def _user_turn(self, reply: Any) -> str:
+        """Run the user's tool calls until it replies in text; record the text and return it (for the agent)."""
+        budget, round_ = self.max_user_tool_calls, 0
+        while True:
+            if not isinstance(reply, str | dict):
+                raise UserSimulatorError(f"the user simulator returned a {type(reply).__name__}, not a str or a message dict")
+            parsed = parse_action(reply, f"user_{self._counts['turns']}_{round_}", role="user")
+            if parsed.error or not parsed.tool_calls:
+                break
+            if len(parsed.tool_calls) > budget:  # past the budget: nothing runs, the text (if any) goes on
+                self._counts["user_tool_errors"] += 1
+                break
+            budget -= len(parsed.tool_calls)
+            self._run_user_tools(parsed)
+            reply, round_ = self.user.respond(self._user_view()), round_ + 1
+        text = (parsed.content or "").strip() or "..."  # tau2 rejects an empty user message
+        self._dialogue.append({"role": "user", "content": text})
+        self._trajectory.append(UserMessage(role="user", content=text))
+        return text
+
+    def _run_user_tools(self, parsed: ParsedAction) -> None:
+        """The user's tool calls on its side of the environment; the results go to the user only."""
+        self._dialogue.append({"role": "user", "content": parsed.content, "tool_calls": [
+            {"id": r.id, "type": "function", "function": {"name": r.name, "arguments": r.arguments}}
+            for r in parsed.tool_calls]})
+        calls, results = [], []
+        for request in parsed.tool_calls:
+            self._counts["user_tool_calls"] += 1
+            if request.error:  # malformed: never reached tau2, as for the agent
+                self._counts["user_tool_errors"] += 1
+                self._dialogue.append(tool_message(request.id, request.name or "invalid_tool_call", request.error))
+                continue
+            call = ToolCall(id=request.id, name=request.name, arguments=request.arguments, requestor="user")
+            message, status = run_tool_call(self._environment, call, self.tool_timeout_s)
+            self._counts["user_tool_errors"] += int(message.error or status != "ok")
+            if status != "timeout":
+                calls.append(call)
+                results.append(message)
+            self._dialogue.append(tool_message(call.id, call.name, message.content or ""))
+        if calls:
+            self._trajectory.append(UserMessage(role="user", content=parsed.content if parsed.has_text else None,
+                                                tool_calls=calls))
+            self._trajectory.extend(results)
 
     def _run_tools(self, parsed: ParsedAction) -> list[dict]:
         """Execute each call on the tau2 environment; record the ones tau2 can replay in the trajectory."""

@@ -1,14 +1,18 @@
 """User simulators for dual-control tau2 episodes behind one interface: scripted (offline), hf (local model), openai.
 
-A simulator sees only the text dialogue (tau2's user never sees the agent's tool calls): ``reset(task, rng)``
+A simulator sees the text dialogue and its own tool calls, never the agent's (as tau2's user): ``reset(task, rng)``
 returns the user's first message after tau2's default agent greeting, ``respond(dialogue)`` the next one, where
-``dialogue`` is the OpenAI-format list of ``assistant``/``user`` text messages so far, from the agent's side.
-A user ends the episode by including tau2's ``###STOP###``, ``###TRANSFER###`` or ``###OUT-OF-SCOPE###``.
-Endpoint failures raise ``UserSimulatorError``; this module never grades or touches the tau2 environment.
+``dialogue`` is the OpenAI-format list of messages so far, from the agent's side: ``assistant`` (the agent's text),
+``user`` (the user's text, or its tool calls in ``tool_calls``) and ``tool`` (results of the user's calls).
+A reply is a string, or a user message dict with ``tool_calls`` on the domain's user tools (``self.tools``, tau2
+``Tool`` objects the env sets before ``reset``; empty where the user has none). A user ends the episode by
+including tau2's ``###STOP###``, ``###TRANSFER###`` or ``###OUT-OF-SCOPE###``. Endpoint failures raise
+``UserSimulatorError``; the env, not this module, runs the user's tool calls and grades.
 """
 
 from __future__ import annotations
 
+import json
 import re
 import threading
 import time
@@ -33,14 +37,17 @@ class UserSimulatorError(RuntimeError):
 class UserSimulator(ABC):
     """Plays the customer of one task at a time."""
 
+    tools: tuple = ()  # the domain's user tools (tau2 ``Tool``), set by the env
+
     def reset(self, task: Task, rng: np.random.Generator) -> str:
         """Start playing ``task``; return the user's reply to tau2's default greeting."""
         self.task, self.rng = task, rng
         return self.respond([{"role": "assistant", "content": GREETING}])
 
     @abstractmethod
-    def respond(self, dialogue: list[dict]) -> str:
-        """The user's next message given the text dialogue so far (its last message is the agent's)."""
+    def respond(self, dialogue: list[dict]) -> str | dict:
+        """The user's next message given the dialogue so far (its last message is the agent's text, or the results
+        of the user's own tool calls)."""
 
 
 def make_user(kind: str = "scripted", **kwargs: Any) -> UserSimulator:
@@ -61,7 +68,8 @@ def scenario_prompt(task: Task) -> str:
 _DONE = re.compile(r"anything else|is there more|have a (nice|great|good) day|all set|completed|been (processed|done)", re.I)
 _TRANSFER = re.compile(r"transfer(red|ring)? (you )?to a human|human agent", re.I)
 _CONFIRM = re.compile(r"\b(confirm|proceed|shall i|should i|would you like|do you want|yes/no|\(yes\)|go ahead)\b", re.I)
-_IDENTITY = re.compile(r"\b(name|zip|email|e-mail|user id|identify|identity|verify|authenticat\w*|account)\b", re.I)
+_IDENTITY = re.compile(r"\b(name|zip|email|e-mail|user id|phone number|identify|identity|verify|authenticat\w*|account)\b",
+                       re.I)
 _PRONOUNS = ((r"\byou are\b", "I am"), (r"\byou're\b", "I'm"), (r"\byou were\b", "I was"), (r"\byourself\b", "myself"),
              (r"\byours\b", "mine"), (r"\byour\b", "my"), (r"\byou\b", "I"))
 
@@ -81,6 +89,12 @@ class ScriptedUser(UserSimulator):
     confirmations; ends with ``###TRANSFER###`` when transferred and ``###STOP###`` when the agent wraps up or
     after ``max_turns`` replies. Anything else gets its reason for calling again. It does not follow the finer
     scenario conditions ("if the agent asks twice, ..."); use an LLM user for that.
+
+    Where the domain has user tools (telecom), it does what the agent asks on its device: every user tool the
+    agent's message names (``toggle_airplane_mode`` or ``toggle airplane mode``) is called, with the JSON object
+    that follows the name if there is one, else with the arguments of the task's next pending gold user action of
+    that name, else with none (tools that need arguments are then not called). It then reports the results
+    verbatim. It does not understand paraphrases ("turn off flight mode"); use an LLM user for that.
     """
 
     def __init__(self, max_turns: int = 30):
@@ -93,18 +107,26 @@ class ScriptedUser(UserSimulator):
             self._known = first_person((instructions.known_info or "").strip())
         else:  # free-text scenarios (e.g. the mock domain) carry no separate known info
             self._reason, self._known = first_person(str(instructions).strip()), ""
+        criteria = task.evaluation_criteria
+        self._pending = [a for a in (criteria.actions or []) if a.requestor == "user"] if criteria is not None else []
         self._turns = 0
         return super().reset(task, rng)
 
-    def respond(self, dialogue: list[dict]) -> str:
+    def respond(self, dialogue: list[dict]) -> str | dict:
+        last = dialogue[-1] if dialogue else {}
+        if last.get("role") == "tool":
+            return _report(dialogue)
         self._turns += 1
-        text = dialogue[-1]["content"] if dialogue else ""
+        text = last.get("content") or ""
         if len(dialogue) <= 1:
             return f"Hi! {self._reason}"
         if self._turns > self.max_turns:
             return f"I have to go now. {STOP}"
         if _TRANSFER.search(text):
             return TRANSFER
+        calls = self._requested_calls(text)
+        if calls:
+            return {"role": "user", "content": None, "tool_calls": calls}
         if _CONFIRM.search(text):
             return "Yes, please go ahead."
         if _IDENTITY.search(text) and self._known:
@@ -112,6 +134,51 @@ class ScriptedUser(UserSimulator):
         if _DONE.search(text):
             return f"No, that's all. Thank you! {STOP}"
         return self._reason
+
+    def _requested_calls(self, text: str) -> list[dict]:
+        """The user tool calls the agent's text asks for, in the order it names them."""
+        found, taken = [], [False] * len(text)
+        for tool in sorted(self.tools, key=lambda t: -len(t.name)):  # "toggle_data_saver_mode" before "toggle_data"
+            pattern = rf"(?<![\w-])(?:{tool.name}|{tool.name.replace('_', ' ')})(?![\w-])"
+            for match in re.finditer(pattern, text, re.I):
+                if not any(taken[match.start():match.end()]):
+                    taken[match.start():match.end()] = [True] * (match.end() - match.start())
+                    found.append((match.start(), tool, _json_after(text, match.end())))
+        calls = []
+        for _, tool, arguments in sorted(found, key=lambda f: f[0]):
+            gold = next((a for a in self._pending if a.name == tool.name and arguments in (None, a.arguments)), None)
+            if gold is not None:
+                self._pending.remove(gold)
+                arguments = gold.arguments
+            required = [n for n, f in tool.params.model_fields.items() if f.is_required()]
+            if arguments is None and required:
+                continue
+            call = {"type": "function", "function": {"name": tool.name, "arguments": arguments or {}}}
+            if call not in calls:
+                calls.append(call)
+        return calls
+
+
+def _json_after(text: str, start: int) -> dict | None:
+    """A JSON object right after a tool's name ("... set_network_mode_preference with {"mode": "4g_5g_preferred"}")."""
+    match = re.match(r"\s*(?:with|using|:|\()?\s*(?=\{)", text[start:])
+    if match is None:
+        return None
+    try:
+        value, _ = json.JSONDecoder().raw_decode(text, start + match.end())
+    except json.JSONDecodeError:
+        return None
+    return value if isinstance(value, dict) else None
+
+
+def _report(dialogue: list[dict]) -> str:
+    """What the user tells the agent after its tool calls: each result, verbatim."""
+    results = []
+    for message in reversed(dialogue):
+        if message.get("role") != "tool":
+            break
+        results.append(f"{message.get('name')}: {' '.join(str(message.get('content')).split())}")
+    return "I did that. " + " ".join(reversed(results))
 
 
 # --------------------------------------------------------------------------------------------------- hf
