@@ -20,7 +20,7 @@ from abc import ABC, abstractmethod
 from typing import Any
 
 import numpy as np
-from tau2.data_model.message import AssistantMessage, SystemMessage, UserMessage
+from tau2.data_model.message import AssistantMessage, SystemMessage, ToolCall, ToolMessage, UserMessage
 from tau2.data_model.tasks import StructuredUserInstructions, Task
 from tau2.orchestrator.orchestrator import DEFAULT_FIRST_AGENT_MESSAGE
 from tau2.user.base import OUT_OF_SCOPE, STOP, TRANSFER, UserState
@@ -221,6 +221,8 @@ class HFUser(UserSimulator):
 
     - ``"chat"`` (default): tau2's user guidelines and the task scenario as the system prompt, the dialogue with roles
       flipped (the agent speaks as ``user``), as tau2 does for its LLM user. Fits instruct models that can follow it.
+      With user tools (telecom) they go to the chat template, and a reply is parsed for tool calls by TRL's
+      ``parse_response`` (templates TRL knows; with others the reply stays text).
     - ``"transcript"``: a call transcript that the model continues by one ``Customer:`` line (a worked example call,
       then the scenario and the dialogue so far), with no chat template. A 135M instruct model (SmolLM2) given
       tau2's chat prompt answers as a customer-service bot; continuing a transcript it answers as the customer.
@@ -249,6 +251,14 @@ class HFUser(UserSimulator):
         self.max_replies = max_replies
         self._torch = torch
         self.model.eval()
+        if style == "chat" and getattr(tokenizer, "response_template", None) is None \
+                and getattr(tokenizer, "response_schema", None) is None:
+            from trl.chat_template_utils import add_response_schema
+
+            try:
+                add_response_schema(tokenizer)
+            except ValueError:
+                pass  # a template TRL does not know: replies are text only
 
     def reset(self, task: Task, rng: np.random.Generator) -> str:
         self._system = scenario_prompt(task) if self.style == "chat" else scenario_text(task)
@@ -256,7 +266,7 @@ class HFUser(UserSimulator):
         self._turns = 0
         return super().reset(task, rng)
 
-    def respond(self, dialogue: list[dict]) -> str:
+    def respond(self, dialogue: list[dict]) -> str | dict:
         self._turns += 1
         input_ids = self._chat_ids(dialogue) if self.style == "chat" else self._transcript_ids(dialogue)
         input_ids = input_ids.to(self.model.device)
@@ -267,7 +277,12 @@ class HFUser(UserSimulator):
         with self._torch.no_grad():
             output = self.model.generate(input_ids, attention_mask=self._torch.ones_like(input_ids),
                                          max_new_tokens=self.max_new_tokens, pad_token_id=self._pad_id(), **sampling)
-        reply = self.tokenizer.decode(output[0, input_ids.shape[1]:], skip_special_tokens=True).strip()
+        new_ids = output[0, input_ids.shape[1]:].tolist()
+        if self.style == "chat" and self.tools:
+            message = self._tool_calls(new_ids, input_ids[0].tolist())
+            if message is not None:
+                return message
+        reply = self.tokenizer.decode(new_ids, skip_special_tokens=True).strip()
         if self.style == "transcript":
             reply = reply.split("\n")[0].strip()
         if self.max_replies is not None and self._turns >= self.max_replies and not any(t in reply for t in STOP_TOKENS):
@@ -276,17 +291,29 @@ class HFUser(UserSimulator):
         return reply or "..."
 
     def _chat_ids(self, dialogue: list[dict]):
-        flipped = [{"role": "user" if m["role"] == "assistant" else "assistant", "content": m["content"]} for m in dialogue]
-        messages = [{"role": "system", "content": self._system}, *flipped]
+        messages = [{"role": "system", "content": self._system}, *map(_flip, dialogue)]
         if getattr(self.tokenizer, "chat_template", None):
-            return self.tokenizer.apply_chat_template(messages, add_generation_prompt=True, return_tensors="pt",
-                                                      return_dict=True)["input_ids"]
+            tools = [tool.openai_schema for tool in self.tools] or None
+            return self.tokenizer.apply_chat_template(messages, tools=tools, add_generation_prompt=True,
+                                                      return_tensors="pt", return_dict=True)["input_ids"]
         text = "\n".join(f"{m['role']}: {m['content']}" for m in messages) + "\nassistant:"
         return self.tokenizer(text, return_tensors="pt")["input_ids"]
 
+    def _tool_calls(self, new_ids: list[int], prefix: list[int]) -> dict | None:
+        if getattr(self.tokenizer, "response_template", None) is None and getattr(self.tokenizer, "response_schema",
+                                                                                  None) is None:
+            return None
+        from trl.chat_template_utils import parse_response
+
+        parsed = parse_response(self.tokenizer, new_ids, prefix=prefix, tools=[t.openai_schema for t in self.tools])
+        if not parsed.get("tool_calls"):
+            return None
+        return {"role": "user", "content": parsed.get("content") or None, "tool_calls": parsed["tool_calls"]}
+
     def _transcript_ids(self, dialogue: list[dict]):
+        # Text only: the transcript style has no place for tool calls (the user's own calls are left out).
         lines = [f"{'Agent' if m['role'] == 'assistant' else 'Customer'}: {' '.join(str(m['content']).split())}"
-                 for m in dialogue]
+                 for m in dialogue if m["role"] != "tool" and m.get("content")]
         text = (f"{TRANSCRIPT_EXAMPLE}Next call. Instructions for the customer: {self._system}\n"
                 + "".join(f"{line}\n" for line in lines) + "Customer:")
         return self.tokenizer(text, return_tensors="pt", add_special_tokens=False)["input_ids"]
@@ -294,6 +321,20 @@ class HFUser(UserSimulator):
     def _pad_id(self) -> int | None:
         pad = self.tokenizer.pad_token_id
         return pad if pad is not None else self.tokenizer.eos_token_id
+
+
+def _flip(message: dict) -> dict:
+    """The user's view for a chat model that plays the user: the agent speaks as ``user``, the user as ``assistant``
+    (with its tool calls); results of the user's calls stay ``tool``."""
+    if message["role"] == "tool":
+        return {"role": "tool", "tool_call_id": message.get("tool_call_id"), "name": message.get("name"),
+                "content": message["content"]}
+    if message["role"] == "assistant":
+        return {"role": "user", "content": message["content"]}
+    flipped = {"role": "assistant", "content": message.get("content") or ""}
+    if message.get("tool_calls"):
+        flipped["tool_calls"] = message["tool_calls"]
+    return flipped
 
 
 def _load_shared(path: str, tokenizer: Any, device: str | None, model_kwargs: dict) -> tuple[Any, Any]:
@@ -328,20 +369,25 @@ class OpenAIUser(UserSimulator):
         self.llm_args = {"api_base": api_base, "api_key": api_key, "temperature": temperature, "timeout": timeout_s,
                          "num_retries": 0, "max_retries": 0, **llm_args}
 
-    def reset(self, task: Task, rng: np.random.Generator) -> str:
-        self._user = Tau2UserSimulator(instructions=str(task.user_scenario), llm=self.model, llm_args=self.llm_args)
+    def reset(self, task: Task, rng: np.random.Generator) -> str | dict:
+        # With user tools (telecom) tau2's simulator also switches to its tool-use guidelines.
+        self._user = Tau2UserSimulator(tools=list(self.tools) or None, instructions=str(task.user_scenario),
+                                       llm=self.model, llm_args=self.llm_args)
         self._user.set_seed(int(rng.integers(2**31)))
         return super().reset(task, rng)
 
-    def respond(self, dialogue: list[dict]) -> str:
-        history = [AssistantMessage(role="assistant", content=m["content"]) if m["role"] == "assistant"
-                   else UserMessage(role="user", content=m["content"]) for m in dialogue]
+    def respond(self, dialogue: list[dict]) -> str | dict:
+        history = [_tau2_message(m) for m in dialogue]
         state = UserState(system_messages=[SystemMessage(role="system", content=self._user.system_prompt)],
                           messages=history[:-1])
         error: Exception | None = None
         for attempt in range(self.max_retries + 1):
             try:
                 message, _ = self._user.generate_next_message(history[-1], state.model_copy(deep=True))
+                if message.tool_calls:
+                    return {"role": "user", "content": message.content, "tool_calls": [
+                        {"id": c.id, "type": "function", "function": {"name": c.name, "arguments": c.arguments}}
+                        for c in message.tool_calls]}
                 return message.content or "..."
             except Exception as exc:  # litellm raises its own hierarchy; any failure here is an endpoint failure
                 error = exc
@@ -351,3 +397,14 @@ class OpenAIUser(UserSimulator):
             f"user simulator endpoint {self.api_base} (model {self.model}) failed after {self.max_retries + 1} "
             f"attempts: {type(error).__name__}: {error}"
         ) from error
+
+
+def _tau2_message(message: dict):
+    """A dialogue message (the user's view, OpenAI format) as the tau2 message its user simulator keeps."""
+    if message["role"] == "assistant":
+        return AssistantMessage(role="assistant", content=message["content"])
+    if message["role"] == "tool":
+        return ToolMessage(id=message.get("tool_call_id", ""), role="tool", content=message["content"], requestor="user")
+    calls = [ToolCall(id=c.get("id", ""), name=c["function"]["name"], arguments=c["function"]["arguments"],
+                      requestor="user") for c in message.get("tool_calls") or []]
+    return UserMessage(role="user", content=message.get("content"), tool_calls=calls or None)

@@ -179,3 +179,54 @@ def test_telecom_episode_json_round_trips_through_tau2(env):
 
     again = SimulationRun.model_validate(json.loads(env.simulation.model_dump_json()))
     assert sum(bool(m.tool_calls) for m in again.messages if isinstance(m, UserMessage)) == 8
+
+
+def test_openai_user_calls_user_tools_through_tau2s_simulator(monkeypatch):
+    # tau2's own UserSimulator drives the endpoint; only its LLM call is replaced (no network here).
+    import tau2.user.user_simulator as tau2_user
+    from tau2.data_model.message import AssistantMessage, ToolCall
+
+    seen = []
+
+    def fake_generate(model, messages, tools=None, **kwargs):
+        seen.append((messages, tools))
+        if len(seen) == 2:
+            return AssistantMessage(role="assistant", content=None,
+                                    tool_calls=[ToolCall(id="u1", name="check_status_bar", arguments={})])
+        return AssistantMessage(role="assistant", content=f"reply {len(seen)}")
+
+    monkeypatch.setattr(tau2_user, "generate", fake_generate)
+    env = envs.Tau2Env(domain="telecom", split="base", user="openai", model="m", api_base="http://127.0.0.1:9/v1")
+    env.reset(options={"task_id": TASK})
+    obs, *_, info = env.step("What does your status bar show?")
+    assert obs == [{"role": "user", "content": "reply 3"}] and info["user_tool_calls"] == 1
+    assert "toggle_airplane_mode" in {t.name for t in seen[0][1]}  # the user's tools went to the LLM
+    tool_results = [m for m in seen[2][0] if m.role == "tool"]
+    assert len(tool_results) == 1 and "Airplane Mode" in tool_results[0].content  # and the result came back to it
+    calls = [c for m in env._trajectory if isinstance(m, UserMessage) and m.tool_calls for c in m.tool_calls]
+    assert [(c.name, c.requestor) for c in calls] == [("check_status_bar", "user")]
+
+
+def test_hf_user_parses_tool_calls_from_its_chat_template(tmp_path):
+    import torch
+
+    tiny = pytest.importorskip("modeling_sinkmoe.tiny")
+    path = tiny.build_tiny_checkpoint(tmp_path / "tiny", arch="llama")
+    env = envs.Tau2Env(domain="telecom", split="base", user="hf", model=str(path), max_new_tokens=8)
+    user = env.user
+    scripted = ["Hi, I have no signal.", '<tool_call>\n{"name": "check_status_bar", "arguments": {}}\n</tool_call>',
+                "It shows airplane mode."]
+    prompts = []
+
+    def generate(input_ids, **kwargs):  # a model that says what we script, through the real template and parser
+        prompts.append(user.tokenizer.decode(input_ids[0]))
+        text = scripted[len(prompts) - 1] + "<|im_end|>"
+        reply = user.tokenizer(text, return_tensors="pt", add_special_tokens=False)["input_ids"]
+        return torch.cat([input_ids, reply], dim=1)
+
+    user.model.generate = generate
+    env.reset(options={"task_id": TASK})
+    obs, *_, info = env.step("What does your status bar show?")
+    assert obs == [{"role": "user", "content": "It shows airplane mode."}] and info["user_tool_calls"] == 1
+    assert '"name": "toggle_airplane_mode"' in prompts[0]  # the user's tools are in its prompt
+    assert "Airplane Mode" in prompts[-1].split("<tool_response>")[-1]  # the result is in the next one
