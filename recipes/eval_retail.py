@@ -77,6 +77,7 @@ def evaluate(a: EvalArguments) -> dict:
     tasks = tasks.select(range(min(a.num_tasks or len(tasks), len(tasks))))
     with tempfile.TemporaryDirectory() as workdir:
         args = trainer_config(a, workdir)
+        args.env_id = ru.env_id_for(a.domain, args.env_id)
         env_factory = partial(gymnasium.make, args.env_id, **ru.resolve_env_kwargs(args.env_kwargs))
         ru.probe_environment(env_factory, tasks[0])
         model, tokenizer, path = ru.load_model(a.model_name_or_path, attn)

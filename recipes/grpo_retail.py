@@ -1,6 +1,7 @@
-"""Train a tool-using agent on tau2-bench retail with multi-turn GRPO.
+"""Train a tool-using agent on tau2-bench retail (or another tau2 domain) with multi-turn GRPO.
 
     accelerate launch recipes/grpo_retail.py                                   # tiny CPU default (configs/tiny_cpu.yaml)
+    accelerate launch recipes/grpo_retail.py --config recipes/configs/telecom_tiny_cpu.yaml    # telecom: the user acts
     accelerate launch --config_file recipes/accelerate/fsdp2.yaml recipes/grpo_retail.py \
         --config recipes/configs/gpt_oss_20b.yaml
 
@@ -140,6 +141,7 @@ def main(argv: list[str] | None = None, callbacks: tuple = ()) -> dict:
     ru.check_output_dir(args.output_dir, args.resume_from_checkpoint, script.overwrite_output_dir)
     resume = resume_point(args)
     train, evaluation = task_datasets(script)
+    args.env_id = ru.env_id_for(script.domain, args.env_id)
     env_factory = partial(gymnasium.make, args.env_id, **ru.resolve_env_kwargs(args.env_kwargs))
     ru.probe_environment(env_factory, train[0])
     model_path = model_args.model_name_or_path or ru.default_warm_start_checkpoint()

@@ -98,11 +98,30 @@ def default_smollm2_checkpoint() -> Path:
     return path
 
 
+TINY = "tiny"  # what --model_name_or_path may say for the random-init tiny SinkMoe in the cache folder
+
+
 def resolve_model_path(name_or_path: str | None) -> str | None:
-    """`smollm2` (unless a folder of that name exists) means the converted SmolLM2; anything else is kept."""
-    if name_or_path == SMOLLM2 and not Path(name_or_path).exists():
-        return str(default_smollm2_checkpoint())
+    """`smollm2` / `tiny` (unless a folder of that name exists) mean the converted SmolLM2 / the random-init tiny
+    SinkMoe; anything else is kept."""
+    if name_or_path in (SMOLLM2, TINY) and not Path(name_or_path).exists():
+        return str(default_smollm2_checkpoint() if name_or_path == SMOLLM2 else default_tiny_checkpoint())
     return name_or_path
+
+
+def env_id_for(domain: str, env_id: str) -> str:
+    """`env_id`, unless it is one of ours registered for another tau2 domain: then the id of `domain`'s env, so that
+    `--domain telecom` alone switches from a retail config's `SinkFlex/Tau2Retail-v0` to `SinkFlex/Tau2Telecom-v0`."""
+    from envs import ENV_IDS
+
+    registered = ENV_IDS.get(env_id, (None, {}))[1].get("domain")
+    if registered in (None, domain):
+        return env_id
+    for other, (_, kwargs) in ENV_IDS.items():
+        if kwargs.get("domain") == domain:
+            return other
+    raise RecipeError(f"env_id {env_id!r} is for tau2 domain {registered!r}, and no SinkFlex env id serves {domain!r}; "
+                      f"pass --env_id")
 
 
 def resolve_env_kwargs(env_kwargs: dict | None) -> dict:

@@ -234,3 +234,53 @@ def test_eval_recipe_end_to_end(tiny_checkpoint, tmp_path):
     assert res["reward_mean@1"] == pytest.approx(res["trainer_logged_val_reward_mean@1"])
     assert json.loads((out / "results.json").read_text())["pass^2"] == res["pass^2"]
     assert (out / "tasks.csv").read_text().splitlines()[0].startswith("task_id,trials,successes")
+
+
+def test_domain_switches_a_sinkflex_env_id_to_that_domains():
+    assert ru.env_id_for("telecom", "SinkFlex/Tau2Retail-v0") == "SinkFlex/Tau2Telecom-v0"
+    assert ru.env_id_for("retail", "SinkFlex/Tau2Retail-v0") == "SinkFlex/Tau2Retail-v0"
+    assert ru.env_id_for("telecom", "SinkFlex/ToyTool-v0") == "SinkFlex/ToyTool-v0"  # not a tau2 id: kept
+    assert ru.env_id_for("telecom", "my/OwnEnv-v0") == "my/OwnEnv-v0"
+    with pytest.raises(ru.RecipeError, match="no SinkFlex env id serves 'nowhere'"):
+        ru.env_id_for("nowhere", "SinkFlex/Tau2Retail-v0")
+
+
+TELECOM_TASK = "[service_issue]airplane_mode_on|unseat_sim_card[PERSONA:None]"
+
+
+def test_telecom_trains_and_evaluates_with_domain_alone(tiny_checkpoint, tmp_path):
+    # A retail config plus `--domain telecom`: the env id follows the domain, the user acts on its phone.
+    summary = run([*FAST, "--domain", "telecom", "--env_id", "SinkFlex/Tau2Retail-v0", "--task_ids", TELECOM_TASK,
+                   "--eval_split", "test", "--max_episode_tokens", "16384", "--model_name_or_path",
+                   str(tiny_checkpoint()), "--output_dir", str(tmp_path / "run")])
+    assert summary["steps"] == 1 and len(summary["val_reward_mean@1"]) == 1
+    episodes = [json.loads(line) for line in (tmp_path / "run" / "episodes.jsonl").read_text().splitlines()]
+    assert {e["row"]["domain"] for e in episodes} == {"telecom"}
+    assert all(e["prompt_tokens"] > 14000 for e in episodes)  # the telecom policy, not retail's (7K tokens)
+    res = eval_retail.main(["--model_name_or_path", str(tiny_checkpoint()), "--domain", "telecom", "--split", "test",
+                            "--num_tasks", "1", "--num_trials", "1", "--max_turns", "2", "--max_new_tokens_per_turn",
+                            "8", "--max_episode_tokens", "16384", "--use_cpu", "true", "--output_dir",
+                            str(tmp_path / "eval")])
+    assert res["tasks"] == 1 and res["domain"] == "telecom"
+
+
+def test_telecom_config_budgets_fit_its_expert_episodes(tiny_checkpoint, tmp_path):
+    from functools import partial
+
+    from envs import OracleAgent
+    from envs.tasks import get_task, split_ids
+    from trainer.expert import record_expert_episodes
+    from trainer.rendering import ChatRenderer
+
+    script, args, model_args = grpo_retail.parse_args(["--config", str(ROOT / "recipes/configs/telecom_tiny_cpu.yaml"),
+                                                       "--output_dir", str(tmp_path)])
+    assert model_args.model_name_or_path == ru.TINY and set(script.task_ids) <= set(split_ids("telecom", "train"))
+    tokenizer, eos = ru.load_tokenizer(str(tiny_checkpoint()))
+    solved, unsolved = record_expert_episodes(
+        partial(gymnasium.make, args.env_id, **args.env_kwargs), ChatRenderer(tokenizer, eos),
+        [{"task_id": t, "domain": "telecom"} for t in script.task_ids],
+        lambda row: OracleAgent(get_task("telecom", row["task_id"]), "telecom"), args)
+    assert not unsolved and max(len(e) for e in solved) < args.max_episode_tokens
+    # Every task needs the user to act on its phone (a gold user action), not the agent alone.
+    assert all(any(a.requestor == "user" for a in get_task("telecom", t).evaluation_criteria.actions)
+               for t in script.task_ids)
