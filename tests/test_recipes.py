@@ -36,7 +36,7 @@ def _fast_config() -> str:
 FAST = ["--config", _fast_config(), "--num_generations_eval", "1", "--domain", "mock", "--train_split", "base", "--eval_split", "base", "--num_eval_tasks", "1",
         "--env_id", "SinkFlex/Tau2Mock-v0", "--num_generations", "2", "--per_device_train_batch_size", "2",
         "--per_device_eval_batch_size", "1", "--max_new_tokens_per_turn", "8", "--max_turns", "2",
-        "--max_steps", "1", "--eval_steps", "1", "--save_steps", "1", "--disable_tqdm", "true"]
+        "--max_steps", "1", "--num_iterations", "1", "--eval_steps", "1", "--save_steps", "1", "--disable_tqdm", "true"]
 
 
 def run(argv, callbacks=()):

@@ -1,15 +1,16 @@
-# The default of `accelerate launch recipes/grpo_retail.py`: GRPO on six tau2 retail train tasks, starting from the
-# tiny SinkMoe warm-started by SFT on their expert episodes (built offline into the cache folder on first use, from
-# configs/sft_tiny_cpu.yaml), sink_flex attention, tau2's scripted user, tools and grader. Three of the six tasks
-# need two writes (113, 76, 81), three need one (105, 88, 85). The reward on these tasks, sampled at temperature 1,
-# is evaluated before the first step and after the last. About 10 minutes on 2 cores once the warm start is cached.
+# The default of `accelerate launch recipes/grpo_retail.py`: GRPO on four tau2 retail train tasks, starting from the
+# tiny SinkMoe warm-started by SFT on expert episodes of six (built offline into the cache folder on first use, from
+# configs/sft_tiny_cpu.yaml), sink_flex attention, tau2's scripted user, tools and grader. Three of the four need
+# two writes (113, 76, 81), one needs one (88). The warm start's other two tasks (105, 85) are left out: sampled, it
+# solves them 0-18% of the time, so their groups are mostly all-zero and carry no GRPO signal. The reward on the
+# four tasks, sampled at temperature 1, is evaluated before the first step and after the last.
 model_name_or_path: null            # null = the warm-started tiny SinkMoe (cache folder)
 attn_implementation: sink_flex
 dtype: float32
 
 domain: retail
-task_ids: ["113", "76", "81", "105", "88", "85"]
-eval_task_ids: ["113", "76", "81", "105", "88", "85"]
+task_ids: ["113", "76", "81", "88"]
+eval_task_ids: ["113", "76", "81", "88"]
 
 env_id: SinkFlex/Tau2Retail-v0
 env_kwargs: {user: scripted}
@@ -23,21 +24,22 @@ use_cpu: true
 bf16: false
 gradient_checkpointing: false      # tiny model: recomputing activations costs more time than the memory it saves
 seed: 0
-max_steps: 16
+max_steps: 64                       # optimizer steps: 16 rounds of rollouts, each used for num_iterations updates
+num_iterations: 4                   # PPO-style reuse of each batch under the clipped ratio (rollouts cost ~85% of a step)
 learning_rate: 1.0e-4
 lr_scheduler_type: constant
-per_device_train_batch_size: 8
+per_device_train_batch_size: 16     # 2 tasks x 8 rollouts per round
 gradient_accumulation_steps: 1
-num_generations: 4
-per_device_eval_batch_size: 24
+num_generations: 8
+per_device_eval_batch_size: 16
 num_generations_eval: 4
 beta: 0.0
 temperature: 1.0
 logging_steps: 1
 eval_strategy: steps
 eval_on_start: true
-eval_steps: 16
+eval_steps: 64
 save_strategy: steps
-save_steps: 8
+save_steps: 32
 log_episodes_steps: 1
 report_to: none
