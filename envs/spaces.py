@@ -100,6 +100,9 @@ class ParsedAction:
         return bool(self.content and self.content.strip())
 
 
+EMPTY_MESSAGE = "Error: empty message; send text to the user or call a tool."
+
+
 def parse_action(action: Any, call_id_prefix: str, role: str = "assistant") -> ParsedAction:
     """Normalize an action (or, with ``role="user"``, a user simulator's reply); tool calls without an id get
     ``f"{call_id_prefix}_{i}"`` so replays are deterministic."""
@@ -118,7 +121,7 @@ def parse_action(action: Any, call_id_prefix: str, role: str = "assistant") -> P
     calls = [_parse_tool_call(raw, f"{call_id_prefix}_{i}") for i, raw in enumerate(raw_calls)]
     parsed = ParsedAction(content, calls)
     if not calls and not parsed.has_text:
-        parsed.error = "Error: empty message; send text to the user or call a tool."
+        parsed.error = EMPTY_MESSAGE
     return parsed
 
 

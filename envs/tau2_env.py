@@ -23,7 +23,8 @@ from tau2.evaluator.evaluator import EvaluationType, evaluate_simulation
 from tau2.user.base import OUT_OF_SCOPE, STOP, TRANSFER
 from tau2.utils.utils import get_now
 
-from envs.spaces import AssistantAction, ChatMessages, ParsedAction, ToolCallRequest, parse_action, tool_message
+from envs.spaces import (EMPTY_MESSAGE, AssistantAction, ChatMessages, ParsedAction, ToolCallRequest, parse_action,
+                         tool_message)
 from envs.tasks import domain_data, fresh_environment, get_task, grading_domain, split_ids
 from envs.tool_exec import run_tool_call
 from envs.users import GREETING, UserSimulator, UserSimulatorError, make_user
@@ -45,14 +46,14 @@ class Tau2Env(gym.Env):
     """A tau2 domain and task split behind ``reset``/``step``.
 
     Args:
-        domain: tau2 domain name (``"retail"``, ``"airline"`` or ``"mock"``).
+        domain: tau2 domain name (``"retail"``, ``"airline"``, ``"mock"`` or ``"telecom"``).
         split: task split from tau2's ``split_tasks.json`` (``"train"``, ``"test"``, ``"base"``), used when
             ``reset`` samples a task; ``options={"task_id": ...}`` may name any task of the domain.
         user: ``"scripted"``, ``"hf"``, ``"openai"`` or a ``UserSimulator`` instance; ``user_kwargs`` go to it.
         max_turns: agent actions per episode; the episode is truncated (reward 0, as tau2's max steps) after it.
         tool_timeout_s: time limit of a tool call that has to run isolated (see ``envs.tool_exec``).
         max_user_tool_calls: user tool calls per user turn (telecom); a reply that would go past it is not run,
-            and its text (or "...") goes to the agent.
+            its text (or "...") goes to the agent, and it counts as one ``user_tool_errors``.
 
     Observations, actions and ``info`` follow the "Environment protocol" of the design doc: counters
     ``turns``, ``tool_calls``, ``invalid_actions``, ``tool_errors``, ``user_tool_calls`` and ``user_tool_errors``
@@ -151,9 +152,13 @@ class Tau2Env(gym.Env):
             if not isinstance(reply, str | dict):
                 raise UserSimulatorError(f"the user simulator returned a {type(reply).__name__}, not a str or a message dict")
             parsed = parse_action(reply, f"user_{self._counts['turns']}_{round_}", role="user")
-            if parsed.error or not parsed.tool_calls:
+            if parsed.error not in (None, EMPTY_MESSAGE):
+                raise UserSimulatorError(f"the user simulator's reply is not a user message: {parsed.error}")
+            if not parsed.tool_calls:
                 break
-            if len(parsed.tool_calls) > budget:  # past the budget: nothing runs, the text (if any) goes on
+            # Past the budget, or a domain whose user has no tools (whose calls tau2 could still replay as gold
+            # actions): nothing runs, the text (if any) goes on.
+            if len(parsed.tool_calls) > budget or not self._data.has_user_tools:
                 self._counts["user_tool_errors"] += 1
                 break
             budget -= len(parsed.tool_calls)

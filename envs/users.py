@@ -39,7 +39,7 @@ class UserSimulator(ABC):
 
     tools: tuple = ()  # the domain's user tools (tau2 ``Tool``), set by the env
 
-    def reset(self, task: Task, rng: np.random.Generator) -> str:
+    def reset(self, task: Task, rng: np.random.Generator) -> str | dict:
         """Start playing ``task``; return the user's reply to tau2's default greeting."""
         self.task, self.rng = task, rng
         return self.respond([{"role": "assistant", "content": GREETING}])
@@ -58,9 +58,10 @@ def make_user(kind: str = "scripted", **kwargs: Any) -> UserSimulator:
     return kinds[kind](**kwargs)
 
 
-def scenario_prompt(task: Task) -> str:
-    """tau2's user-simulator system prompt (its global guidelines plus the task scenario), as tau2 builds it."""
-    return Tau2UserSimulator(instructions=str(task.user_scenario)).system_prompt
+def scenario_prompt(task: Task, tools: tuple = ()) -> str:
+    """tau2's user-simulator system prompt (its global guidelines plus the task scenario), as tau2 builds it; with
+    user tools, tau2's guidelines for a user who acts."""
+    return Tau2UserSimulator(tools=list(tools) or None, instructions=str(task.user_scenario)).system_prompt
 
 
 # --------------------------------------------------------------------------------------------------- scripted
@@ -68,8 +69,9 @@ def scenario_prompt(task: Task) -> str:
 _DONE = re.compile(r"anything else|is there more|have a (nice|great|good) day|all set|completed|been (processed|done)", re.I)
 _TRANSFER = re.compile(r"transfer(red|ring)? (you )?to a human|human agent", re.I)
 _CONFIRM = re.compile(r"\b(confirm|proceed|shall i|should i|would you like|do you want|yes/no|\(yes\)|go ahead)\b", re.I)
-_IDENTITY = re.compile(r"\b(name|zip|email|e-mail|user id|phone number|identify|identity|verify|authenticat\w*|account)\b",
-                       re.I)
+_IDENTITY = re.compile(r"\b(name|zip|email|e-mail|user id|identify|identity|verify|authenticat\w*|account)\b", re.I)
+_IDENTITY_BY_PHONE = re.compile(r"\bphone number\b", re.I)  # telecom accounts are found by phone number
+_NEGATED = re.compile(r"(\bnot|n't|\bnever|\bno need to)\b[\w ]{0,12}$", re.I)  # "do not toggle ...", "don't reboot ..."
 _PRONOUNS = ((r"\byou are\b", "I am"), (r"\byou're\b", "I'm"), (r"\byou were\b", "I was"), (r"\byourself\b", "myself"),
              (r"\byours\b", "mine"), (r"\byour\b", "my"), (r"\byou\b", "I"))
 
@@ -91,16 +93,17 @@ class ScriptedUser(UserSimulator):
     scenario conditions ("if the agent asks twice, ..."); use an LLM user for that.
 
     Where the domain has user tools (telecom), it does what the agent asks on its device: every user tool the
-    agent's message names (``toggle_airplane_mode`` or ``toggle airplane mode``) is called, with the JSON object
-    that follows the name if there is one, else with the arguments of the task's next pending gold user action of
-    that name, else with none (tools that need arguments are then not called). It then reports the results
-    verbatim. It does not understand paraphrases ("turn off flight mode"); use an LLM user for that.
+    agent's message names (``toggle_airplane_mode`` or ``toggle airplane mode``), unless negated ("do not ..."),
+    is called once, with the JSON object that follows the name if there is one, else with the arguments of the
+    task's next pending gold user action of that name (each gold action's once; after that, the last ones used),
+    else with none (tools that need arguments are then not called). It then reports the results verbatim. It does
+    not understand paraphrases ("turn off flight mode"); use an LLM user for that.
     """
 
     def __init__(self, max_turns: int = 30):
         self.max_turns = max_turns
 
-    def reset(self, task: Task, rng: np.random.Generator) -> str:
+    def reset(self, task: Task, rng: np.random.Generator) -> str | dict:
         instructions = task.user_scenario.instructions
         if isinstance(instructions, StructuredUserInstructions):
             self._reason = first_person(instructions.reason_for_call.strip())
@@ -109,6 +112,7 @@ class ScriptedUser(UserSimulator):
             self._reason, self._known = first_person(str(instructions).strip()), ""
         criteria = task.evaluation_criteria
         self._pending = [a for a in (criteria.actions or []) if a.requestor == "user"] if criteria is not None else []
+        self._used: dict[str, dict] = {}  # the last arguments each user tool was called with
         self._turns = 0
         return super().reset(task, rng)
 
@@ -129,7 +133,7 @@ class ScriptedUser(UserSimulator):
             return {"role": "user", "content": None, "tool_calls": calls}
         if _CONFIRM.search(text):
             return "Yes, please go ahead."
-        if _IDENTITY.search(text) and self._known:
+        if (_IDENTITY.search(text) or (self.tools and _IDENTITY_BY_PHONE.search(text))) and self._known:
             return self._known
         if _DONE.search(text):
             return f"No, that's all. Thank you! {STOP}"
@@ -141,21 +145,25 @@ class ScriptedUser(UserSimulator):
         for tool in sorted(self.tools, key=lambda t: -len(t.name)):  # "toggle_data_saver_mode" before "toggle_data"
             pattern = rf"(?<![\w-])(?:{tool.name}|{tool.name.replace('_', ' ')})(?![\w-])"
             for match in re.finditer(pattern, text, re.I):
+                if _NEGATED.search(text[:match.start()]):
+                    continue
                 if not any(taken[match.start():match.end()]):
                     taken[match.start():match.end()] = [True] * (match.end() - match.start())
                     found.append((match.start(), tool, _json_after(text, match.end())))
         calls = []
         for _, tool, arguments in sorted(found, key=lambda f: f[0]):
             gold = next((a for a in self._pending if a.name == tool.name and arguments in (None, a.arguments)), None)
-            if gold is not None:
-                self._pending.remove(gold)
-                arguments = gold.arguments
+            if arguments is None:
+                arguments = gold.arguments if gold is not None else self._used.get(tool.name)
             required = [n for n, f in tool.params.model_fields.items() if f.is_required()]
             if arguments is None and required:
                 continue
             call = {"type": "function", "function": {"name": tool.name, "arguments": arguments or {}}}
             if call not in calls:
                 calls.append(call)
+                self._used[tool.name] = arguments
+                if gold is not None:
+                    self._pending.remove(gold)
         return calls
 
 
@@ -260,14 +268,13 @@ class HFUser(UserSimulator):
             except ValueError:
                 pass  # a template TRL does not know: replies are text only
 
-    def reset(self, task: Task, rng: np.random.Generator) -> str:
-        self._system = scenario_prompt(task) if self.style == "chat" else scenario_text(task)
+    def reset(self, task: Task, rng: np.random.Generator) -> str | dict:
+        self._system = scenario_prompt(task, self.tools) if self.style == "chat" else scenario_text(task)
         self._seed = int(rng.integers(2**31))
         self._turns = 0
         return super().reset(task, rng)
 
     def respond(self, dialogue: list[dict]) -> str | dict:
-        self._turns += 1
         input_ids = self._chat_ids(dialogue) if self.style == "chat" else self._transcript_ids(dialogue)
         input_ids = input_ids.to(self.model.device)
         sampling = {"do_sample": True, "temperature": self.temperature} if self.temperature > 0 else {"do_sample": False}
@@ -282,6 +289,7 @@ class HFUser(UserSimulator):
             message = self._tool_calls(new_ids, input_ids[0].tolist())
             if message is not None:
                 return message
+        self._turns += 1  # replies to the agent count toward max_replies, tool calls do not
         reply = self.tokenizer.decode(new_ids, skip_special_tokens=True).strip()
         if self.style == "transcript":
             reply = reply.split("\n")[0].strip()

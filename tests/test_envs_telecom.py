@@ -108,7 +108,11 @@ def test_scripted_user_acts_on_named_tools_with_given_or_gold_arguments():
     assert calls("Please set_network_mode_preference.") == [("set_network_mode_preference", {"mode": "4g_5g_preferred"})]
     assert calls('Run set_network_mode_preference with {"mode": "3g_only"}') == [("set_network_mode_preference",
                                                                                  {"mode": "3g_only"})]
-    # A tool that needs arguments, named without any and with no pending gold action: not called.
+    # Asked again without arguments: the ones it used last time. Negated: not done.
+    assert calls("Please set network mode preference again.") == [("set_network_mode_preference",
+                                                                   {"mode": "3g_only"})]
+    assert calls("Please do NOT toggle airplane mode, and don't reboot device yet.") == user._reason
+    # A tool that needs arguments, named without any, never used and with no pending gold action: not called.
     assert calls("Now check_app_status please.") == user._reason
     assert calls("Can you check_status_bar and run_speed_test?") == [("check_status_bar", {}), ("run_speed_test", {})]
     # After its calls it reports each result verbatim.
@@ -162,14 +166,34 @@ def test_a_user_that_never_stops_calling_tools_is_cut_off():
     assert info["user_tool_calls"] == 3 and info["user_tool_errors"] == 1
 
 
-def test_user_reply_of_a_wrong_type_is_a_clear_error():
+@pytest.mark.parametrize("reply, error", [(42, "returned a int"), ({"role": "assistant", "content": "hi"},
+                                                                   "not a user message.*role must be 'user'")])
+def test_user_reply_that_is_not_a_user_message_is_a_clear_error(reply, error):
     user = _Misbehaving()
-    user.replies = [42]
+    user.replies = [reply]
     env = envs.Tau2Env(domain="telecom", split="base", user=user)
     env.reset(options={"task_id": TASK})
     env.step("Hello")
-    with pytest.raises(envs.UserSimulatorError, match="returned a int"):
+    with pytest.raises(envs.UserSimulatorError, match=error):
         env.step("Anything?")
+
+
+def test_users_without_tools_cannot_act_and_keep_their_retail_replies():
+    # A retail user's tool call would be replayed by tau2 as if it were a gold action: it never runs.
+    user = _Misbehaving()
+    user.replies = [{"role": "user", "content": "ok", "tool_calls": [_call("cancel_pending_order", {
+        "order_id": "#W5918442", "reason": "no longer needed"})]}]
+    env = envs.Tau2Env(domain="retail", split="base", user=user)
+    env.reset(options={"task_id": "0"})
+    env.step("Hello")
+    obs, *_, info = env.step("Anything?")
+    assert obs == [{"role": "user", "content": "ok"}] and (info["user_tool_calls"], info["user_tool_errors"]) == (0, 1)
+    assert not any(isinstance(m, UserMessage) and m.tool_calls for m in env._trajectory)
+    # "phone number" is an identity question only where accounts are found by it (telecom).
+    retail = ScriptedUser()
+    retail.reset(domain_data("retail").tasks["0"], np.random.default_rng(0))
+    wrap_up = "Your exchange has been processed; we will text the phone number on file."
+    assert "###STOP###" in retail.respond([{"role": "assistant", "content": "hi"}, {"role": "assistant", "content": wrap_up}])
 
 
 def test_telecom_episode_json_round_trips_through_tau2(env):
@@ -229,4 +253,5 @@ def test_hf_user_parses_tool_calls_from_its_chat_template(tmp_path):
     obs, *_, info = env.step("What does your status bar show?")
     assert obs == [{"role": "user", "content": "It shows airplane mode."}] and info["user_tool_calls"] == 1
     assert '"name": "toggle_airplane_mode"' in prompts[0]  # the user's tools are in its prompt
+    assert "You have some tools to perform the actions on your end" in prompts[0]  # with tau2's guidelines for them
     assert "Airplane Mode" in prompts[-1].split("<tool_response>")[-1]  # the result is in the next one
