@@ -16,7 +16,7 @@ import functools
 import json
 import threading
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from tau2.agent.llm_agent import AGENT_INSTRUCTION, SYSTEM_PROMPT
@@ -48,9 +48,7 @@ class DomainData:
     tool_schemas: tuple[dict, ...]
     tool_types: dict[str, ToolType]
     tool_params: dict[str, type]
-    user_tools: tuple[Tool, ...] = ()
-    user_tool_types: dict[str, ToolType] = field(default_factory=dict)
-    user_tool_params: dict[str, type] = field(default_factory=dict)
+    user_tools: tuple[Tool, ...] = ()  # tau2's user-side tools (telecom); empty where the user only talks
 
     @property
     def has_user_tools(self) -> bool:
@@ -86,8 +84,6 @@ def domain_data(domain: str) -> DomainData:
         tool_types={name: environment.tools.tool_type(name) for name in environment.tools.tools},
         tool_params={tool.name: tool.params for tool in environment.get_tools()},
         user_tools=user_tools,
-        user_tool_types={tool.name: user_toolkit.tool_type(tool.name) for tool in user_tools},
-        user_tool_params={tool.name: tool.params for tool in user_tools},
     )
 
 

@@ -23,8 +23,15 @@ from tau2.evaluator.evaluator import EvaluationType, evaluate_simulation
 from tau2.user.base import OUT_OF_SCOPE, STOP, TRANSFER
 from tau2.utils.utils import get_now
 
-from envs.spaces import (EMPTY_MESSAGE, AssistantAction, ChatMessages, ParsedAction, ToolCallRequest, parse_action,
-                         tool_message)
+from envs.spaces import (
+    EMPTY_MESSAGE,
+    AssistantAction,
+    ChatMessages,
+    ParsedAction,
+    ToolCallRequest,
+    parse_action,
+    tool_message,
+)
 from envs.tasks import domain_data, fresh_environment, get_task, grading_domain, split_ids
 from envs.tool_exec import run_tool_call
 from envs.users import GREETING, UserSimulator, UserSimulatorError, make_user
@@ -174,47 +181,46 @@ class Tau2Env(gym.Env):
         self._dialogue.append({"role": "user", "content": parsed.content, "tool_calls": [
             {"id": r.id, "type": "function", "function": {"name": r.name, "arguments": r.arguments}}
             for r in parsed.tool_calls]})
-        calls, results = [], []
-        for request in parsed.tool_calls:
-            self._counts["user_tool_calls"] += 1
-            if request.error:  # malformed: never reached tau2, as for the agent
-                self._counts["user_tool_errors"] += 1
-                self._dialogue.append(tool_message(request.id, request.name or "invalid_tool_call", request.error))
-                continue
-            call = ToolCall(id=request.id, name=request.name, arguments=request.arguments, requestor="user")
-            message, status = run_tool_call(self._environment, call, self.tool_timeout_s)
-            self._counts["user_tool_errors"] += int(message.error or status != "ok")
-            if status != "timeout":
-                calls.append(call)
-                results.append(message)
-            self._dialogue.append(tool_message(call.id, call.name, message.content or ""))
-        if calls:
-            self._trajectory.append(UserMessage(role="user", content=parsed.content if parsed.has_text else None,
-                                                tool_calls=calls))
-            self._trajectory.extend(results)
+        shown, outcomes = self._execute(parsed, "user")
+        self._dialogue.extend(shown)
+        self._counts["user_tool_calls"] += len(outcomes)
+        self._counts["user_tool_errors"] += sum(status != "ok" or error for status, error in outcomes)
 
     def _run_tools(self, parsed: ParsedAction) -> list[dict]:
-        """Execute each call on the tau2 environment; record the ones tau2 can replay in the trajectory."""
-        observation, calls, results = [], [], []
-        for request in parsed.tool_calls:
+        """The agent's tool calls; their results are its observation."""
+        shown, outcomes = self._execute(parsed, "assistant")
+        for request, (status, error) in zip(parsed.tool_calls, outcomes, strict=True):
             self._counts["tool_calls"] += 1
-            if request.error:  # malformed: never reached tau2, so it is not part of the tau2 trajectory
-                self._counts["invalid_actions"] += 1
-                self._counts["tool_errors"] += 1
-                observation.append(tool_message(request.id, request.name or "invalid_tool_call", request.error))
-                continue
-            call = ToolCall(id=request.id, name=request.name, arguments=request.arguments)
-            message, status = run_tool_call(self._environment, call, self.tool_timeout_s)
             self._counts["invalid_actions"] += int(status != "ok" or self._bad_arguments(request))
-            self._counts["tool_errors"] += int(message.error)
+            self._counts["tool_errors"] += int(error)
+        return shown
+
+    def _execute(self, parsed: ParsedAction, requestor: str) -> tuple[list[dict], list[tuple[str, bool]]]:
+        """Run each tool call of ``parsed`` on the tau2 environment as ``requestor``; record the ones tau2 can replay.
+
+        Returns the tool messages for the caller and each call's ``(status, error)``: status ``"malformed"`` (it never
+        reached tau2, so it is not part of the tau2 trajectory) or ``run_tool_call``'s, error tau2's flag.
+        """
+        shown, outcomes, calls, results = [], [], [], []
+        for request in parsed.tool_calls:
+            if request.error:
+                shown.append(tool_message(request.id, request.name or "invalid_tool_call", request.error))
+                outcomes.append(("malformed", True))
+                continue
+            call = ToolCall(id=request.id, name=request.name, arguments=request.arguments, requestor=requestor)
+            message, status = run_tool_call(self._environment, call, self.tool_timeout_s)
             if status != "timeout":  # a call that hung would hang tau2's replay of the trajectory too
                 calls.append(call)
                 results.append(message)
-            observation.append(tool_message(call.id, call.name, message.content or ""))
-        if calls or parsed.has_text:
+            shown.append(tool_message(call.id, call.name, message.content or ""))
+            outcomes.append((status, message.error))
+        if requestor == "assistant" and (calls or parsed.has_text):
             self._trajectory.append(AssistantMessage(role="assistant", content=parsed.content, tool_calls=calls or None))
-            self._trajectory.extend(results)
-        return observation
+        elif calls:  # a user message with tool calls carries text only if it has some, as tau2 records it
+            self._trajectory.append(UserMessage(role="user", content=parsed.content if parsed.has_text else None,
+                                                tool_calls=calls))
+        self._trajectory.extend(results)
+        return shown, outcomes
 
     def _bad_arguments(self, request: ToolCallRequest) -> bool:
         """Unknown tool, or arguments missing, extra or of the wrong type for the tool's signature."""

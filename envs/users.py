@@ -259,14 +259,7 @@ class HFUser(UserSimulator):
         self.max_replies = max_replies
         self._torch = torch
         self.model.eval()
-        if style == "chat" and getattr(tokenizer, "response_template", None) is None \
-                and getattr(tokenizer, "response_schema", None) is None:
-            from trl.chat_template_utils import add_response_schema
-
-            try:
-                add_response_schema(tokenizer)
-            except ValueError:
-                pass  # a template TRL does not know: replies are text only
+        self._parses_tool_calls = style == "chat" and _add_response_parser(tokenizer)
 
     def reset(self, task: Task, rng: np.random.Generator) -> str | dict:
         self._system = scenario_prompt(task, self.tools) if self.style == "chat" else scenario_text(task)
@@ -285,7 +278,7 @@ class HFUser(UserSimulator):
             output = self.model.generate(input_ids, attention_mask=self._torch.ones_like(input_ids),
                                          max_new_tokens=self.max_new_tokens, pad_token_id=self._pad_id(), **sampling)
         new_ids = output[0, input_ids.shape[1]:].tolist()
-        if self.style == "chat" and self.tools:
+        if self._parses_tool_calls and self.tools:
             message = self._tool_calls(new_ids, input_ids[0].tolist())
             if message is not None:
                 return message
@@ -308,9 +301,6 @@ class HFUser(UserSimulator):
         return self.tokenizer(text, return_tensors="pt")["input_ids"]
 
     def _tool_calls(self, new_ids: list[int], prefix: list[int]) -> dict | None:
-        if getattr(self.tokenizer, "response_template", None) is None and getattr(self.tokenizer, "response_schema",
-                                                                                  None) is None:
-            return None
         from trl.chat_template_utils import parse_response
 
         parsed = parse_response(self.tokenizer, new_ids, prefix=prefix, tools=[t.openai_schema for t in self.tools])
@@ -329,6 +319,18 @@ class HFUser(UserSimulator):
     def _pad_id(self) -> int | None:
         pad = self.tokenizer.pad_token_id
         return pad if pad is not None else self.tokenizer.eos_token_id
+
+
+def _add_response_parser(tokenizer) -> bool:
+    """Give the tokenizer TRL's response template for its chat template, if TRL knows it; whether it has one."""
+    if getattr(tokenizer, "response_template", None) is None and getattr(tokenizer, "response_schema", None) is None:
+        from trl.chat_template_utils import add_response_schema
+
+        try:
+            add_response_schema(tokenizer)
+        except ValueError:
+            return False  # a template TRL does not know: replies are text only
+    return True
 
 
 def _flip(message: dict) -> dict:
