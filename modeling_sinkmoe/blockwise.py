@@ -254,7 +254,10 @@ def _blockwise_attention(query, key, value, mask, scale):
     groups = h // hkv
     # [B, H, Sq, D] -> [B, Hkv, Sq*G, D]: row s*G + g is query s of group member g (one copy, fused with upcast)
     q = (query.float() * scale).unflatten(1, (hkv, groups)).transpose(2, 3).reshape(b, hkv, sq * groups, -1)
-    k, v = key.float().contiguous(), value.float().contiguous()
+    # A head whose [Skv, D] block is dense (a KV cache's view of its buffer) is read in place: copying the cache
+    # was most of a decode step. Other layouts (e.g. transposed projections) are made contiguous once.
+    k, v = (t.float() if t.stride(-1) == 1 and t.stride(-2) == t.shape[-1] else t.float().contiguous()
+            for t in (key, value))
     tiles = _Tiles(mask, b, sq, skv, query.device)
     if torch.is_grad_enabled() and (query.requires_grad or key.requires_grad or value.requires_grad):
         out, lse = _BlockwiseAttention.apply(q, k, v, tiles, groups)

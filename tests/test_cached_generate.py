@@ -5,6 +5,7 @@ Logits are sharpened (LM head x 20) so greedy decoding of a random tiny model ha
 """
 
 import contextlib
+from unittest import mock
 
 import pytest
 import torch
@@ -127,3 +128,25 @@ def test_sampled_logprobs_with_reuse_agree_with_the_training_forward(attn, tiny_
         diffs = [abs(train[pos - 1, tok].item() - x) for pos, tok, x in tokens]
         assert prompt[tokens[0][0]] == tokens[0][1]
         assert max(diffs) < 1e-4, max(diffs)
+
+
+def test_one_batched_decode_per_turn_and_rows_that_stop_early_keep_their_own_keys(tiny_checkpoint):
+    """All prompts of a turn decode in one `generate`; a row that ends steps before the others (its keys are then
+    followed by padding in the batch) continues next turn exactly as a from-scratch generate would."""
+    model = sharp_model(tiny_checkpoint(), "sink_flex")
+    torch.manual_seed(3)
+    prompts = [torch.randint(5, 900, (n,)).tolist() for n in (120, 90, 150)]
+    free = GenerationConfig(do_sample=False, max_new_tokens=12, eos_token_id=[EOS], pad_token_id=0)
+    free_replies = [reference(model, free, p) for p in prompts]
+    stop = free_replies[0][1]  # row 0 stops after two tokens; the others, which never emit it, run on
+    assert all(stop not in r for r in free_replies[1:]) and EOS not in free_replies[0][:2]
+    config = GenerationConfig(do_sample=False, max_new_tokens=12, eos_token_id=[stop, EOS], pad_token_id=0)
+    generate = CachedGenerate(lambda: contextlib.nullcontext(model), config, [stop, EOS])
+    for turn in range(3):
+        with mock.patch.object(model, "generate", wraps=model.generate) as spy:
+            got, _ = generate(prompts)
+        assert spy.call_count == 1, turn
+        if turn == 0:
+            assert len(got[0]) == 2 < min(len(got[1]), len(got[2]))
+        assert got == [reference(model, config, p) for p in prompts], turn
+        prompts = [p + r + torch.randint(5, 900, (7 + 3 * i,)).tolist() for i, (p, r) in enumerate(zip(prompts, got, strict=True))]

@@ -1,37 +1,93 @@
-"""Generation that keeps each episode's KV cache across turns and computes a group's shared prompt once.
+"""Generation that keeps each episode's KV cache across turns, computes a group's shared prompt once, and decodes
+every prompt of a turn in one batch.
 
 TRL's HF generate path re-reads every episode from its first token on every turn; with tau2's 7K-token policy
-prompt that prefill is nearly all of a CPU rollout. `CachedGenerate` is a `GenerateFn` for the rollout worker: per
-prompt it finds the cache whose tokens are the longest prefix of it (the episode's own cache from its last turn, or
-the snapshot of a reset prompt that several prompts of this call share), and hands it to transformers' `generate`,
-which then processes only the tokens after it. Prompts run one at a time (batch 1), so no padding enters any
-cache and the tokens are the ones a cacheless run would give (greedy: identical; tests check it). Caches of
-episodes that were not continued in a call are dropped; `max_cached_tokens` bounds the rest (past it, an episode
-is simply prefilled again next turn). With `return_logprobs`, it also returns each sampled token's logprob under
-the temperature-scaled logits (what TRL's training forward computes), so rollout and training numerics can be compared.
+prompt that prefill is nearly all of a CPU rollout. `CachedGenerate` is a `GenerateFn` for the rollout worker. Per
+prompt it finds the cached tokens that are the longest prefix of it (the episode's own cache from its last turn, or
+the snapshot of a reset prompt that several prompts of this call share) and prefills only the rest, one prompt at a
+time, so no padding enters a prompt's keys. Then the per-prompt caches are left-padded to one length and stacked,
+and one transformers `generate` call decodes all prompts together (the attention mask hides the padding, positions
+come from it), so a turn costs about as many decode steps as its longest reply, not the sum of all replies. After
+the call each prompt's real keys are cut back out and kept for its next turn. Caches of episodes that were not
+continued in a call are dropped; `max_cached_tokens` bounds the rest (past it, an episode is prefilled again next
+turn). With `return_logprobs`, it also returns each sampled token's logprob under the temperature-scaled logits (what
+TRL's training forward computes), so rollout and training numerics can be compared.
 
-It is for the unsharded HF path: under FSDP or DeepSpeed ZeRO-3 every forward is collective and ranks must make
-the same calls, and vLLM caches prefixes itself, so the trainer uses TRL's batched generate there.
+Caches here are plain `DynamicCache` layers on every layer, sliding ones included (their masks still bound the
+attention): a sliding-window layer forgets the keys that a row which finished early would need next turn. It is for
+the unsharded HF path: under FSDP or DeepSpeed ZeRO-3 every forward is collective and ranks must make the same
+calls, and vLLM caches prefixes itself, so the trainer uses TRL's batched generate there.
 """
 
 from __future__ import annotations
 
 import copy
-from collections import Counter
+import functools
+import inspect
 from dataclasses import dataclass
-from typing import Any
 
 import torch
+from transformers.cache_utils import DynamicCache, DynamicLayer
+
+KV = list[tuple[torch.Tensor, torch.Tensor]]  # per layer: keys and values `[1, heads, tokens, head_dim]`
 
 
 @dataclass
 class _Entry:
     ids: list[int]  # the tokens the cache holds, in order
-    cache: Any
+    kv: KV
+
+
+class _GrowingLayer(DynamicLayer):
+    """A `DynamicLayer` that writes new keys into spare room instead of concatenating. transformers' layer copies the
+    whole cache at every decode step (`torch.cat`); at 16 rows x 8K tokens that copy was a third of a CPU rollout.
+    `reserve` extra slots are allocated whenever it grows; anything that replaces `keys` (crop, batch select) just
+    makes the next update allocate again."""
+
+    def __init__(self, reserve: int = 0):
+        super().__init__()
+        self.reserve, self._buffers, self._view = reserve, None, None
+
+    def update(self, key_states: torch.Tensor, value_states: torch.Tensor, *args, **kwargs):
+        if not self.is_initialized:
+            self.lazy_initialization(key_states, value_states)
+        n, m = self.get_seq_length(), key_states.shape[-2]
+        if self.keys is not self._view or n + m > self._buffers[0].shape[-2]:
+            self._buffers = tuple(self._grown(old, new, n, n + m + self.reserve)
+                                  for old, new in ((self.keys, key_states), (self.values, value_states)))
+        keys, values = self._buffers
+        keys[..., n : n + m, :], values[..., n : n + m, :] = key_states, value_states
+        self.keys, self.values = self._view, _ = keys[..., : n + m, :], values[..., : n + m, :]
+        return self.keys, self.values
+
+    @classmethod
+    def holding(cls, keys: torch.Tensor, values: torch.Tensor, n: int, reserve: int) -> _GrowingLayer:
+        """A layer whose cache is the first `n` slots of these buffers; the rest is room to grow into."""
+        layer = cls(reserve)
+        layer.lazy_initialization(keys, values)
+        layer._buffers = keys, values
+        layer.keys, layer.values = layer._view, _ = keys[..., :n, :], values[..., :n, :]
+        return layer
+
+    @staticmethod
+    def _grown(old: torch.Tensor, new: torch.Tensor, n: int, capacity: int) -> torch.Tensor:
+        buffer = new.new_zeros(*new.shape[:2], capacity, new.shape[-1])
+        if n:
+            buffer[..., :n, :] = old
+        return buffer
+
+
+def _cache(reserve: int = 0, kv: KV | None = None) -> DynamicCache:
+    """A cache of growing layers, optionally holding `kv` (copied, so the source is never written)."""
+    cache = DynamicCache()
+    cache.layer_class_to_replicate = functools.partial(_GrowingLayer, reserve)
+    for layer, (k, v) in enumerate(kv or []):
+        cache.update(k, v, layer)
+    return cache
 
 
 class CachedGenerate:
-    """`__call__(prompts) -> (sampled ids per prompt, None)`; `model_context()` yields the model to generate with."""
+    """`__call__(prompts) -> (sampled ids per prompt, logprobs or None)`; `model_context()` yields the model."""
 
     def __init__(self, model_context, generation_config, eos_token_ids: list[int], max_cached_tokens: int = 1 << 20,
                  batched=None, min_prompt_tokens: int = 0, return_logprobs: bool = False):
@@ -41,10 +97,10 @@ class CachedGenerate:
         self.return_logprobs = return_logprobs
         self.generation_config.output_logits = return_logprobs  # raw logits, before any logits processor
         self.eos_token_ids, self.max_cached_tokens = list(eos_token_ids), max_cached_tokens
-        # Short prompts: one batched generate (no cache) beats batch-1 calls whose decode cannot be shared.
+        # Short prompts: one batched generate (no cache) beats prefilling them one at a time.
         self.batched, self.min_prompt_tokens = batched, min_prompt_tokens
         self.entries: list[_Entry] = []
-        self.processed_tokens = 0  # tokens the model read (prefill + decode), for benchmarks and tests
+        self.processed_tokens = 0  # real tokens the model read (prefill + decode), for benchmarks and tests
         self.calls = 0
 
     def reset(self) -> None:
@@ -56,42 +112,73 @@ class CachedGenerate:
         if self.batched is not None and max(map(len, prompts)) < self.min_prompt_tokens:
             self.entries = []
             return self.batched(prompts)
-        kept: list[_Entry] = []
-        replies, logprobs = [], []
+        if min(map(len, prompts)) < 1:
+            raise ValueError("CachedGenerate got an empty prompt")
         with self.model_context() as model, torch.no_grad():
             shared = self._shared_snapshots(model, prompts)
-            bases = [self._longest_prefix(p, shared) or self._longest_prefix(p, self.entries) for p in prompts]
-            users = Counter(id(b) for b in bases if b is not None)
-            for prompt, base in zip(prompts, bases, strict=True):
-                cache = None
-                if base is not None:  # generate extends a cache in place: the last prompt to use one moves it
-                    users[id(base)] -= 1
-                    cache = base.cache if users[id(base)] == 0 else copy.deepcopy(base.cache)
-                reply, cache, reply_logprobs = self._generate(model, prompt, cache, 0 if base is None else len(base.ids))
-                replies.append(reply)
-                logprobs.append(reply_logprobs)
-                cached, sequence = cache.get_seq_length(), prompt + reply
-                if cached <= len(sequence) and sum(len(e.ids) for e in kept) + cached <= self.max_cached_tokens:
-                    kept.append(_Entry(sequence[:cached], cache))
+            kvs = [self._prefill(model, p, self._longest_prefix(p, shared) or self._longest_prefix(p, self.entries))
+                   for p in prompts]
+            replies, logprobs, kvs = self._decode(model, prompts, kvs)
+        kept, total = [], 0
+        for prompt, reply, kv in zip(prompts, replies, kvs, strict=True):
+            ids = (prompt + reply)[:-1]  # generate never feeds its last sampled token
+            if total + len(ids) <= self.max_cached_tokens:
+                kept.append(_Entry(ids, kv))
+                total += len(ids)
         self.entries = kept  # episodes that ended (not continued in this call) give their caches back
         return replies, (logprobs if self.return_logprobs else None)
 
-    def _generate(self, model, prompt: list[int], cache, cached: int) -> tuple[list[int], Any, list[float] | None]:
+    def _prefill(self, model, prompt: list[int], base: _Entry | None) -> KV | None:
+        """Keys and values of `prompt[:-1]`, extending `base` (left as it is) by the tokens it lacks."""
+        start = 0 if base is None else len(base.ids)
+        suffix = prompt[start:-1]
+        if not suffix:
+            return None if base is None else base.kv
+        cache = _cache(kv=None if base is None else base.kv)  # a copy: bases are shared
         device = next(model.parameters()).device
-        input_ids = torch.tensor([prompt], device=device)
-        kwargs = {"cache": cache} if cache is not None else {}
-        out = model.generate(input_ids, attention_mask=torch.ones_like(input_ids), generation_config=self.generation_config,
-                             **kwargs)
-        reply = out.sequences[0, len(prompt) :].tolist()
-        self.processed_tokens += len(prompt) - cached + max(len(reply) - 1, 0)
-        end = next((i for i, t in enumerate(reply) if t in self.eos_token_ids), None)
-        reply = reply if end is None else reply[: end + 1]
-        logprobs = None
-        if self.return_logprobs:
-            temperature = self.generation_config.temperature or 1.0
-            logits = torch.cat(out.logits[: len(reply)]).float() / temperature
-            logprobs = logits.log_softmax(-1).gather(-1, torch.tensor(reply, device=logits.device)[:, None])[:, 0].tolist()
-        return reply, out.cache, logprobs
+        model(input_ids=torch.tensor([suffix], device=device), cache=cache, use_cache=True,
+              position_ids=torch.arange(start, len(prompt) - 1, device=device)[None], **self._one_logit(model))
+        self.processed_tokens += len(suffix)
+        return [(layer.keys, layer.values) for layer in cache.layers]
+
+    def _decode(self, model, prompts: list[list[int]], kvs: list[KV | None]):
+        """One `generate` over all prompts on their stacked, left-padded caches; each row's caches cut back out."""
+        device = next(model.parameters()).device
+        cached = [len(p) - 1 for p in prompts]
+        width = max(cached)
+        pads = [width - n for n in cached]
+        reserve = self.generation_config.max_new_tokens or 0
+        stacked = _cache(reserve)
+        like = next((kv for kv in kvs if kv is not None), None)
+        for layer, (k, v) in enumerate(like or []):  # rows without a cache (one-token prompts) are all padding
+            keys, values = (t.new_zeros(len(prompts), t.shape[1], width + reserve, t.shape[3]) for t in (k, v))
+            for i, (kv, pad) in enumerate(zip(kvs, pads, strict=True)):
+                if kv is not None:
+                    keys[i, :, pad:width], values[i, :, pad:width] = kv[layer][0][0], kv[layer][1][0]
+            stacked.layers.append(_GrowingLayer.holding(keys, values, width, reserve))
+        pad_id = self.generation_config.pad_token_id
+        pad_id = self.eos_token_ids[0] if pad_id is None else pad_id
+        input_ids = torch.tensor([[pad_id] * pad + p for p, pad in zip(prompts, pads, strict=True)], device=device)
+        attention_mask = torch.tensor([[0] * pad + [1] * len(p) for p, pad in zip(prompts, pads, strict=True)],
+                                      device=device)
+        out = model.generate(input_ids, attention_mask=attention_mask, cache=stacked,
+                             generation_config=self.generation_config)
+        replies, logprobs, row_kvs = [], [], []
+        layers = [(layer.keys, layer.values) for layer in out.cache.layers]
+        for i, pad in enumerate(pads):
+            reply = out.sequences[i, width + 1 :].tolist()
+            end = next((j for j, t in enumerate(reply) if t in self.eos_token_ids), None)
+            reply = reply if end is None else reply[: end + 1]
+            self.processed_tokens += len(reply)  # the last prompt token, and every reply token but the last
+            replies.append(reply)
+            row_kvs.append([(k[i : i + 1, :, pad : width + len(reply)], v[i : i + 1, :, pad : width + len(reply)])
+                            for k, v in layers])
+            if self.return_logprobs:
+                temperature = self.generation_config.temperature or 1.0
+                logits = torch.stack([step[i] for step in out.logits[: len(reply)]]).float() / temperature
+                chosen = torch.tensor(reply, device=logits.device)[:, None]
+                logprobs.append(logits.log_softmax(-1).gather(-1, chosen)[:, 0].tolist())
+        return replies, logprobs, row_kvs
 
     def _shared_snapshots(self, model, prompts: list[list[int]]) -> list[_Entry]:
         """Caches of the reset prompts that two or more prompts of this call start with and no entry covers yet."""
@@ -100,15 +187,16 @@ class CachedGenerate:
             if self._longest_prefix(prompt, self.entries) is None:
                 counts[tuple(prompt)] = counts.get(tuple(prompt), 0) + 1
         snapshots = []
-        device = next(model.parameters()).device
         for prompt, n in counts.items():
-            if n < 2 or len(prompt) < 2:
-                continue
-            ids = list(prompt[:-1])  # generate feeds the last prompt token itself
-            out = model(input_ids=torch.tensor([ids], device=device), use_cache=True)
-            self.processed_tokens += len(ids)
-            snapshots.append(_Entry(ids, out.cache))
+            if n >= 2 and len(prompt) >= 2:
+                snapshots.append(_Entry(list(prompt[:-1]), self._prefill(model, list(prompt), None)))
         return snapshots
+
+    @staticmethod
+    def _one_logit(model) -> dict:
+        """A prefill needs no logits; models that can skip the LM head on the prompt (vocab x tokens) are told so."""
+        forward = getattr(model, "get_base_model", lambda: model)().forward
+        return {"logits_to_keep": 1} if "logits_to_keep" in inspect.signature(forward).parameters else {}
 
     @staticmethod
     def _longest_prefix(prompt: list[int], entries: list[_Entry]) -> _Entry | None:
