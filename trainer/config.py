@@ -57,7 +57,7 @@ class MultiTurnGRPOConfig(GRPOConfig):
     kv_cache_min_prompt_tokens: int = field(
         default=1024,
         metadata={"help": "Turns whose longest prompt is shorter use TRL's batched generate (cheaper for short "
-                  "prompts, where re-reading the history costs less than decoding one prompt at a time)."},
+                  "prompts, where re-reading the history costs less than prefilling each prompt on its own)."},
     )
     max_cached_tokens: int = field(
         default=1 << 20,
