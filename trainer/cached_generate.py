@@ -171,6 +171,7 @@ class CachedGenerate:
             reply = reply if end is None else reply[: end + 1]
             self.processed_tokens += len(reply)  # the last prompt token, and every reply token but the last
             replies.append(reply)
+            # Views into the batch's buffers (no copy): they live until no kept entry of this turn needs them.
             row_kvs.append([(k[i : i + 1, :, pad : width + len(reply)], v[i : i + 1, :, pad : width + len(reply)])
                             for k, v in layers])
             if self.return_logprobs:
