@@ -41,6 +41,7 @@ class ChatRenderer:
             except ValueError:
                 pass  # unknown template: parse_response falls back to plain-text actions
         self.chat_template = None if is_chat_template_prefix_preserving(tokenizer) else get_training_chat_template(tokenizer)
+        self._stub_ids: dict[tuple, list[int]] = {}  # observation_ids' stub renderings, by tools and tool names
 
     def _ids(self, messages: list[dict], tools: list[dict] | None, add_generation_prompt: bool) -> list[int]:
         ids = self.tokenizer.apply_chat_template(
@@ -68,7 +69,9 @@ class ChatRenderer:
         stub = {"role": "assistant", "content": "" if names else "stub"}
         if names:  # some templates (gpt-oss) derive a tool response's header from the preceding call
             stub["tool_calls"] = [{"type": "function", "function": {"name": n, "arguments": {}}} for n in names]
-        prefix = self._ids([_STUB_USER, stub], tools, add_generation_prompt=False)
+        key = (json.dumps(tools, sort_keys=True, default=str), tuple(names))  # the stub depends on nothing else
+        if (prefix := self._stub_ids.get(key)) is None:  # rendering the tools is most of a render's time
+            prefix = self._stub_ids[key] = self._ids([_STUB_USER, stub], tools, add_generation_prompt=False)
         full = self._ids([_STUB_USER, stub, *messages], tools, add_generation_prompt=True)
         ends = [i for i, t in enumerate(prefix) if t in self.end_of_turn_ids]
         if not ends:
