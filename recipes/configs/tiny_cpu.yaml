@@ -25,7 +25,7 @@ bf16: false
 gradient_checkpointing: false      # tiny model: recomputing activations costs more time than the memory it saves
 seed: 0
 max_steps: 64                       # optimizer steps: 16 rounds of rollouts, each used for num_iterations updates
-num_iterations: 4                   # PPO-style reuse of each batch under the clipped ratio (rollouts cost ~85% of a step)
+num_iterations: 4                   # PPO-style reuse of each batch under the clipped ratio (chosen when rollouts were ~85% of a round)
 learning_rate: 1.0e-4
 lr_scheduler_type: constant
 per_device_train_batch_size: 16     # 2 tasks x 8 rollouts per round
