@@ -53,11 +53,11 @@ class _GrowingLayer(DynamicLayer):
             self.lazy_initialization(key_states, value_states)
         n, m = self.get_seq_length(), key_states.shape[-2]
         if self.keys is not self._view or n + m > self._buffers[0].shape[-2]:
-            self._buffers = tuple(self._grown(old, new, n, n + m + self.reserve)
-                                  for old, new in ((self.keys, key_states), (self.values, value_states)))
+            self._hold(*(self._grown(old, new, n, n + m + self.reserve)
+                         for old, new in ((self.keys, key_states), (self.values, value_states))), n)
         keys, values = self._buffers
         keys[..., n : n + m, :], values[..., n : n + m, :] = key_states, value_states
-        self.keys, self.values = self._view, _ = keys[..., : n + m, :], values[..., : n + m, :]
+        self._hold(keys, values, n + m)
         return self.keys, self.values
 
     @classmethod
@@ -65,9 +65,12 @@ class _GrowingLayer(DynamicLayer):
         """A layer whose cache is the first `n` slots of these buffers; the rest is room to grow into."""
         layer = cls(reserve)
         layer.lazy_initialization(keys, values)
-        layer._buffers = keys, values
-        layer.keys, layer.values = layer._view, _ = keys[..., :n, :], values[..., :n, :]
+        layer._hold(keys, values, n)
         return layer
+
+    def _hold(self, keys: torch.Tensor, values: torch.Tensor, n: int) -> None:
+        self._buffers = keys, values
+        self.keys, self.values = self._view, _ = keys[..., :n, :], values[..., :n, :]
 
     @staticmethod
     def _grown(old: torch.Tensor, new: torch.Tensor, n: int, capacity: int) -> torch.Tensor:
@@ -134,7 +137,8 @@ class CachedGenerate:
         suffix = prompt[start:-1]
         if not suffix:
             return None if base is None else base.kv
-        cache = _cache(kv=None if base is None else base.kv)  # a copy: bases are shared
+        # A copy (bases are shared), with room for the suffix so that it is copied once.
+        cache = _cache(0, None) if base is None else _cache(len(suffix), base.kv)
         device = next(model.parameters()).device
         model(input_ids=torch.tensor([suffix], device=device), cache=cache, use_cache=True,
               position_ids=torch.arange(start, len(prompt) - 1, device=device)[None], **self._one_logit(model))
