@@ -149,6 +149,12 @@ def _curve(run: Path) -> list[tuple[int, float]]:
     return [(r["step"], r["episode/reward_mean"]) for r in rows if "episode/reward_mean" in r]
 
 
+def shown(path: str) -> str:
+    """A path as written into study.json: the home folder as `~`, so a study file can be shared as it is."""
+    home = str(Path.home())
+    return "~" + path[len(home):] if path.startswith(home + os.sep) else path
+
+
 def collect(study: StudyArguments, out: Path, model: str, tasks: list[str], trials: int) -> dict:
     seeds = []
     for s in study.seeds:
@@ -163,7 +169,7 @@ def collect(study: StudyArguments, out: Path, model: str, tasks: list[str], tria
     def mean(key):
         return sum(r[key] for r in seeds) / len(seeds)
 
-    result = {"start_model": model, "config": Path(study.config).name, "tasks": tasks, "trials_per_task": trials,
+    result = {"start_model": shown(model), "config": Path(study.config).name, "tasks": tasks, "trials_per_task": trials,
               "episodes_per_evaluation": trials * len(tasks), "temperature": 1.0, "seeds": seeds,
               "mean_delta_grpo": mean("delta_grpo"), "mean_delta_control": mean("delta_control"),
               "mean_before": mean("before"), "mean_after_grpo": mean("after_grpo"),

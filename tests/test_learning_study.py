@@ -31,7 +31,8 @@ def test_study_collects_deltas_per_seed_and_plots(tmp_path):
         write_run(tmp_path, f"heldout-grpo-{seed}", 0.0, pass1=0.1 * (seed + 1))
     write_run(tmp_path, "heldout-before", 0.0, pass1=0.0)
     study = learning_study.StudyArguments(seeds=[0, 1], heldout_tasks=3, output_dir=str(tmp_path))
-    result = learning_study.collect(study, tmp_path, "warm", ["a", "b"], 5)
+    result = learning_study.collect(study, tmp_path, str(Path.home() / "cache" / "warm"), ["a", "b"], 5)
+    assert result["start_model"] == str(Path("~") / "cache" / "warm")
     assert result["mean_delta_grpo"] == pytest.approx(((0.55 - 0.30) + (0.50 - 0.40)) / 2)
     assert result["mean_delta_control"] == pytest.approx(((0.32 - 0.30) + (0.36 - 0.40)) / 2)
     assert result["episodes_per_evaluation"] == 10 and result["seeds"][1]["train_curve_grpo"] == [(1, 0.1), (2, 0.4)]
