@@ -24,8 +24,8 @@ use_cpu: true
 bf16: false
 gradient_checkpointing: false      # tiny model: recomputing activations costs more time than the memory it saves
 seed: 0
-max_steps: 64                       # optimizer steps: 16 rounds of rollouts, each used for num_iterations updates
-num_iterations: 4                   # PPO-style reuse of each batch under the clipped ratio (chosen when rollouts were ~85% of a round)
+max_steps: 72                       # optimizer steps: 12 rounds of rollouts, each used for num_iterations updates
+num_iterations: 6                   # PPO-style reuse of each batch under the clipped ratio (more reuse learned more: 1 < 4 < 6)
 learning_rate: 1.0e-4
 lr_scheduler_type: constant
 per_device_train_batch_size: 16     # 2 tasks x 8 rollouts per round
@@ -38,8 +38,8 @@ temperature: 1.0
 logging_steps: 1
 eval_strategy: steps
 eval_on_start: true
-eval_steps: 64
+eval_steps: 72
 save_strategy: steps
-save_steps: 32
+save_steps: 36
 log_episodes_steps: 1
 report_to: none
