@@ -1,4 +1,4 @@
-"""The learning study's bookkeeping (fast), and the rise itself against its control (slow, ~35 min on 2 cores)."""
+"""The learning study's bookkeeping (fast), and the rise itself against its control (slow, ~30 min on 2 cores)."""
 
 import json
 import sys
@@ -56,8 +56,8 @@ def test_grpo_ends_above_its_control_over_three_seeds(tmp_path):
     """The learning claim of the project (README, "Result"), at the power three seeds give: averaged over seeds 0-2,
     the default job's sampled reward rises and ends above the same runs at learning rate 0. One seed cannot carry
     it: a 64-episode evaluation has a standard error of ~0.06, so one seed's rise or its gap to the control moves by
-    ~0.09 from draw to draw (seed 0 rose +0.172 under the batch-1 sampler and +0.031 under the batched one, with
-    the same config). The >= +0.15 target is the multi-seed study's, not a test's. ~35 min on 2 cores."""
+    ~0.09 from draw to draw (with 16 rounds of 4 updates, seed 0 rose +0.172 under the batch-1 sampler and +0.031
+    under the batched one). The >= +0.15 target is the multi-seed study's, not a test's. ~30 min on 2 cores."""
     result = learning_study.main(["--seeds", "0", "1", "2", "--heldout_tasks", "0", "--output_dir", str(tmp_path)])
     assert result["mean_delta_grpo"] > 0.05, result
     assert result["mean_after_grpo"] > result["mean_after_control"], result
