@@ -25,7 +25,8 @@ bf16: false
 gradient_checkpointing: false      # tiny model: recomputing activations costs more time than the memory it saves
 seed: 0
 max_steps: 72                       # optimizer steps: 12 rounds of rollouts, each used for num_iterations updates
-num_iterations: 6                   # PPO-style reuse of each batch under the clipped ratio (5-seed studies: 2, 4, 6 updates gave +0.08, +0.10, +0.16)
+num_iterations: 6                   # PPO-style reuse of each batch under the clipped ratio; in 5-seed studies
+                                    # 2, 4 and 6 updates a round raised the reward by +0.08, +0.10 and +0.16
 learning_rate: 1.0e-4
 lr_scheduler_type: constant
 per_device_train_batch_size: 16     # 2 tasks x 8 rollouts per round
