@@ -8,8 +8,9 @@
 - ``SinkFlex/Tau2Telecom-v0`` -> ``Tau2Env(domain="telecom", split="train", user="scripted")`` (the user acts too)
 - ``SinkFlex/ToyTool-v0``     -> ``ToyToolEnv()`` (no tau2; for learning tests)
 
-Public API: ``Tau2Env``, ``ToyToolEnv``, ``load_tasks``, ``toy_tasks``, ``OracleAgent``, ``make_user`` and the
-user simulator classes. tau2 (and through it litellm) is imported lazily, on first use of a tau2 name, so the
+Public API: ``Tau2Env``, ``ToyToolEnv``, ``load_tasks`` (tau2's splits and the synthesized ``synth-train`` /
+``synth-test``), ``task_rows``, ``synthesize``, ``toy_tasks``, ``OracleAgent``, ``make_user`` and the user simulator
+classes. tau2 (and through it litellm) is imported lazily, on first use of a tau2 name, so the
 toy env stays dependency-free; ``LITELLM_LOCAL_MODEL_COST_MAP`` is set first so litellm never fetches its
 model price map. This package does not train or generate; it leaves that to ``trainer/``.
 """
@@ -32,7 +33,9 @@ from envs.toy import ToyToolEnv, toy_tasks  # noqa: E402
 
 _LAZY = {
     "Tau2Env": "envs.tau2_env",
-    "load_tasks": "envs.tasks",
+    "load_tasks": "envs.catalog",
+    "task_rows": "envs.catalog",
+    "synthesize": "envs.synth",
     "OracleAgent": "envs.oracle",
     "make_user": "envs.users",
     "UserSimulator": "envs.users",

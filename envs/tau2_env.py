@@ -19,6 +19,7 @@ from gymnasium.error import ResetNeeded
 from pydantic import ValidationError
 from tau2.data_model.message import AssistantMessage, ToolCall, UserMessage
 from tau2.data_model.simulation import SimulationRun, TerminationReason
+from tau2.data_model.tasks import Task
 from tau2.evaluator.evaluator import EvaluationType, evaluate_simulation
 from tau2.user.base import OUT_OF_SCOPE, STOP, TRANSFER
 from tau2.utils.utils import get_now
@@ -95,10 +96,7 @@ class Tau2Env(gym.Env):
         options = options or {}
         if options.get("domain", self.domain) != self.domain:
             raise ValueError(f"Task row for domain {options['domain']!r} passed to a {self.domain!r} Tau2Env.")
-        task_id = options.get("task_id")
-        if task_id is None:
-            task_id = self._task_ids[int(self.np_random.integers(len(self._task_ids)))]
-        self.task = get_task(self.domain, str(task_id))
+        self.task = self._task(options)
         self._environment = fresh_environment(self.domain)
         initial = self.task.initial_state
         if initial is not None:
@@ -112,6 +110,23 @@ class Tau2Env(gym.Env):
         self._done = False
         observation = [{"role": "system", "content": self._data.system_prompt}, {"role": "user", "content": first}]
         return observation, self._info()
+
+    def _task(self, options: dict) -> Task:
+        """``options["task"]`` (a tau2 ``Task``, its dict or JSON: any task, e.g. a synthesized one), else the task
+        ``options["task_id"]`` names, else one of the split drawn with the env's RNG."""
+        task = options.get("task")
+        if isinstance(task, Task):
+            return task
+        if isinstance(task, str | bytes):
+            return Task.model_validate_json(task)
+        if isinstance(task, dict):
+            return Task.model_validate(task)
+        if task is not None:
+            raise TypeError(f"options['task'] must be a tau2 Task, a dict or JSON, got {type(task).__name__}")
+        task_id = options.get("task_id")
+        if task_id is None:
+            task_id = self._task_ids[int(self.np_random.integers(len(self._task_ids)))]
+        return get_task(self.domain, str(task_id))
 
     def step(self, action: Any):
         if self._done:
