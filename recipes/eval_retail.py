@@ -30,8 +30,10 @@ class EvalArguments:
     model_name_or_path: str | None = field(default=None, metadata={"help": "Checkpoint; default the tiny SinkMoe."})
     attn_implementation: str = field(default="sink_flex", metadata={"help": "eager, sdpa, flex_attention, sink_flex."})
     domain: str = field(default="retail", metadata={"help": "tau2 domain."})
-    split: str = field(default="test", metadata={"help": "Task split to evaluate on."})
+    split: str = field(default="test", metadata={
+        "help": "Task split to evaluate on: tau2's (test, train, base) or synth-test / synth-train (need num_tasks)."})
     num_tasks: int | None = field(default=None, metadata={"help": "Evaluate the first N tasks of the split."})
+    task_seed: int = field(default=0, metadata={"help": "Seed of the synthesized splits (envs.synth)."})
     task_ids: list[str] | None = field(default=None, metadata={"help": "Evaluate these tasks (overrides split)."})
     num_trials: int = field(default=1, metadata={"help": "Trials per task (k of pass^k)."})
     env_id: str = field(default="SinkFlex/Tau2Retail-v0", metadata={"help": "Gymnasium id of the environment."})
@@ -62,19 +64,12 @@ def trainer_config(a: EvalArguments, workdir: str):
 def evaluate(a: EvalArguments) -> dict:
     import gymnasium
 
-    import envs
     from trainer import MultiTurnGRPOTrainer
 
     if a.num_trials < 1 or (a.num_tasks is not None and a.num_tasks < 1):
         raise ru.RecipeError("num_trials and num_tasks must be >= 1")
     attn = ru.check_attn_implementation(a.attn_implementation)
-    try:
-        tasks = envs.load_tasks(a.domain, a.split)
-    except (ValueError, KeyError) as e:
-        raise ru.RecipeError(f"cannot load tasks: {e}") from e
-    if a.task_ids:
-        tasks = ru.task_dataset(a.domain, ru.resolve_task_ids(a.domain, a.split, a.task_ids))
-    tasks = tasks.select(range(min(a.num_tasks or len(tasks), len(tasks))))
+    tasks = ru.task_set(a.domain, a.split, a.task_ids, a.num_tasks, a.task_seed)
     with tempfile.TemporaryDirectory() as workdir:
         args = trainer_config(a, workdir)
         args.env_id = ru.env_id_for(a.domain, args.env_id)

@@ -32,12 +32,16 @@ DEFAULT_CONFIG = Path(__file__).parent / "configs" / "tiny_cpu.yaml"
 @dataclass
 class RetailArguments:
     domain: str = field(default="retail", metadata={"help": "tau2 domain whose tasks are trained on."})
-    train_split: str = field(default="train", metadata={"help": "Task split trained on (tau2's split_tasks.json)."})
-    eval_split: str = field(default="test", metadata={"help": "Held-out split for the validation reward mean@1."})
+    train_split: str = field(default="train", metadata={
+        "help": "Task split trained on: tau2's (train, test, base) or synthesized (synth-train; needs num_train_tasks)."})
+    eval_split: str = field(default="test", metadata={
+        "help": "Held-out split for the validation reward mean@1 (synth-test needs num_eval_tasks)."})
     task_ids: list[str] | None = field(
         default=None, metadata={"help": "Train on these task ids only (any split of the domain); default: train_split."})
-    num_train_tasks: int | None = field(default=None, metadata={"help": "Use only the first N training tasks."})
+    num_train_tasks: int | None = field(default=None, metadata={
+        "help": "Use only the first N training tasks (of a synthesized split: synthesize N)."})
     num_eval_tasks: int | None = field(default=None, metadata={"help": "Validate on the first N held-out tasks."})
+    task_seed: int = field(default=0, metadata={"help": "Seed of the synthesized splits (envs.synth)."})
     eval_task_ids: list[str] | None = field(
         default=None, metadata={"help": "Evaluate on these task ids instead of eval_split (e.g. the training tasks)."})
     overwrite_output_dir: bool = field(default=False, metadata={"help": "Delete a previous run in output_dir first."})
@@ -54,24 +58,9 @@ def parse_args(argv: list[str] | None = None):
 
 
 def task_datasets(script: RetailArguments):
-    from envs import load_tasks
-
-    def take(dataset, n):
-        return dataset if n is None else dataset.select(range(min(n, len(dataset))))
-
-    try:
-        train = load_tasks(script.domain, script.train_split)
-        if script.task_ids:
-            train = ru.task_dataset(script.domain, ru.resolve_task_ids(script.domain, script.train_split,
-                                                                       script.task_ids))
-        train = take(train, script.num_train_tasks)
-        evaluation = load_tasks(script.domain, script.eval_split)
-        if script.eval_task_ids:
-            evaluation = ru.task_dataset(script.domain, ru.resolve_task_ids(script.domain, script.eval_split,
-                                                                            script.eval_task_ids))
-        evaluation = take(evaluation, script.num_eval_tasks)
-    except (ValueError, KeyError) as e:
-        raise ru.RecipeError(f"cannot load tasks: {e}") from e
+    train = ru.task_set(script.domain, script.train_split, script.task_ids, script.num_train_tasks, script.task_seed)
+    evaluation = ru.task_set(script.domain, script.eval_split, script.eval_task_ids, script.num_eval_tasks,
+                             script.task_seed)
     return train, (evaluation if len(evaluation) else None)
 
 

@@ -196,27 +196,31 @@ def parse_recipe_args(dataclasses_: tuple, default_config: Path, argv: list[str]
 
 
 def resolve_task_ids(domain: str, split: str, task_ids: list[str] | None) -> list[str]:
-    """`task_ids` checked against the domain (all named, unknown ones listed), or the whole split."""
-    from envs.tasks import domain_data, split_ids
+    """`task_ids` checked against the domain (tau2 ids or synthesized ones; unknown ones listed), or the whole tau2
+    split."""
+    return [row["task_id"] for row in task_set(domain, split, task_ids)]
+
+
+def task_set(domain: str, split: str, task_ids: list[str] | None = None, n: int | None = None, seed: int = 0):
+    """The named tasks (tau2 ids of `domain` or synthesized ids), else `split` (a synthesized split: its first `n`
+    verified tasks under `seed`), cut to the first `n`: a `datasets.Dataset` of `env.reset` options."""
+    from datasets import Dataset
+
+    from envs.catalog import load_tasks, task_rows
 
     try:
-        known = domain_data(domain).tasks
-        if not task_ids:
-            return list(split_ids(domain, split))
+        if task_ids:
+            rows = Dataset.from_list(task_rows(domain, [str(t) for t in task_ids]))
+        else:
+            rows = load_tasks(domain, split, n=n, seed=seed)
     except (ValueError, KeyError) as e:
         raise RecipeError(f"cannot load tasks: {e}") from e
-    unknown = [t for t in task_ids if str(t) not in known]
-    if unknown:
-        raise RecipeError(f"unknown {domain} task ids: {', '.join(map(str, unknown))}")
-    return [str(t) for t in task_ids]
+    return rows if n is None else rows.select(range(min(n, len(rows))))
 
 
 def task_dataset(domain: str, task_ids: list[str]):
     """Rows like `envs.load_tasks` gives, for the named tasks."""
-    from datasets import Dataset
-
-    return Dataset.from_dict({"task_id": list(task_ids), "domain": [domain] * len(task_ids),
-                              "split": ["named"] * len(task_ids)})
+    return task_set(domain, "named", task_ids)
 
 
 def cuda_in_use(args) -> bool:

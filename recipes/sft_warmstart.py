@@ -30,8 +30,12 @@ DEFAULT_CONFIG = Path(__file__).parent / "configs" / "sft_tiny_cpu.yaml"
 @dataclass
 class WarmStartArguments:
     domain: str = field(default="retail", metadata={"help": "tau2 domain of the expert episodes."})
-    split: str = field(default="train", metadata={"help": "Task split the tasks come from when `task_ids` is unset."})
+    split: str = field(default="train", metadata={
+        "help": "Task split the tasks come from when `task_ids` is unset: tau2's, or synth-train (needs num_tasks)."})
     task_ids: list[str] | None = field(default=None, metadata={"help": "Tasks to record (default: the whole split)."})
+    num_tasks: int | None = field(default=None, metadata={
+        "help": "Only the first N tasks (of a synthesized split: synthesize N)."})
+    task_seed: int = field(default=0, metadata={"help": "Seed of the synthesized splits (envs.synth)."})
     env_id: str = field(default="SinkFlex/Tau2Retail-v0", metadata={"help": "Gymnasium id of the environment."})
     env_kwargs: dict | str | None = field(default=None, metadata={"help": "gymnasium.make kwargs (user, ...); JSON ok."})
     episodes_per_task: int = field(default=1, metadata={"help": "Expert episodes recorded per task."})
@@ -51,17 +55,17 @@ def parse_args(argv: list[str] | None = None):
     return script, args, model_args
 
 
-def expert_dataset(script: WarmStartArguments, task_ids: list[str], tokenizer, eos_ids: list[int]):
+def expert_dataset(script: WarmStartArguments, tasks, tokenizer, eos_ids: list[int]):
     """`(datasets.Dataset of input_ids/assistant_masks, per-task summary)`; RecipeError when nothing is usable."""
     import gymnasium
     from datasets import Dataset
 
     import envs
-    from envs.tasks import get_task
+    from envs.catalog import row_task
     from trainer.expert import ExpertBudgets, ExpertError, record_expert_episodes, sft_row
     from trainer.rendering import ChatRenderer
 
-    rows = [{"task_id": t} for t in task_ids for _ in range(script.episodes_per_task)]
+    rows = [dict(row) for row in tasks for _ in range(script.episodes_per_task)]
     env_factory = partial(gymnasium.make, script.env_id, **ru.resolve_env_kwargs(script.env_kwargs))
     try:
         renderer = ChatRenderer(tokenizer, eos_ids)
@@ -71,14 +75,14 @@ def expert_dataset(script: WarmStartArguments, task_ids: list[str], tokenizer, e
                             max_new_tokens_per_turn=script.max_episode_tokens - 1)
     try:
         solved, unsolved = record_expert_episodes(
-            env_factory, renderer, rows, lambda row: envs.OracleAgent(get_task(script.domain, row["task_id"]),
-                                                                      script.domain), budgets)
+            env_factory, renderer, rows, lambda row: envs.OracleAgent(row_task(script.domain, row), script.domain),
+            budgets)
     except ExpertError as e:
         raise ru.RecipeError(f"cannot build the SFT dataset: {e}") from e
     for e in unsolved:
         print(f"note: task {e.row['task_id']!r} left out: the expert episode ended {e.reason!r} with reward {e.reward}")
     if not solved:
-        raise ru.RecipeError(f"no expert-solvable task among {len(task_ids)} of {script.domain}/{script.split}")
+        raise ru.RecipeError(f"no expert-solvable task among {len(tasks)} of {script.domain}/{script.split}")
     data = [sft_row(e) for e in solved]
     summary = [{k: r[k] for k in ("task_id", "turns")} | {"tokens": len(r["input_ids"]),
                                                          "agent_tokens": sum(r["assistant_masks"])} for r in data]
@@ -96,7 +100,7 @@ def build(argv: list[str] | None = None):
     ru.check_output_dir(args.output_dir, args.resume_from_checkpoint, script.overwrite_output_dir)
     if args.bf16 and not ru.cuda_in_use(args):
         args.bf16 = False  # CPU bf16 autocast is slower here and too coarse for the tiny model's loss
-    task_ids = ru.resolve_task_ids(script.domain, script.split, script.task_ids)
+    tasks = ru.task_set(script.domain, script.split, script.task_ids, script.num_tasks, script.task_seed)
     # The dataset needs only the tokenizer: build it (and fail on its problems) before loading any weights.
     if script.base_size not in SIZES:
         raise ru.RecipeError(f"unknown base_size {script.base_size!r}; choose one of {', '.join(SIZES)}")
@@ -104,7 +108,7 @@ def build(argv: list[str] | None = None):
     tokenizer, eos_ids = ru.load_tokenizer(model_path)
     if not getattr(tokenizer, "chat_template", None):
         raise ru.RecipeError(f"checkpoint {model_path!r} has no chat template; expert episodes need one to render")
-    dataset, tasks = expert_dataset(script, task_ids, tokenizer, eos_ids)
+    dataset, tasks = expert_dataset(script, tasks, tokenizer, eos_ids)
     model, tokenizer, _ = ru.load_model(model_path, attn, model_args.dtype)
     print(f"SFT dataset: {len(dataset)} expert episodes, {sum(t['tokens'] for t in tasks):,} tokens, "
           f"{sum(t['agent_tokens'] for t in tasks):,} of them trained on")
