@@ -44,6 +44,9 @@ class RetailArguments:
     task_seed: int = field(default=0, metadata={"help": "Seed of the synthesized splits (envs.synth)."})
     eval_task_ids: list[str] | None = field(
         default=None, metadata={"help": "Evaluate on these task ids instead of eval_split (e.g. the training tasks)."})
+    warm_start_config: str = field(default="sft_tiny_cpu.yaml", metadata={
+        "help": "SFT config (a path, or a name in recipes/configs) whose result, built once into the cache folder, is "
+                "the start model when model_name_or_path is null."})
     overwrite_output_dir: bool = field(default=False, metadata={"help": "Delete a previous run in output_dir first."})
 
 
@@ -62,6 +65,16 @@ def task_datasets(script: RetailArguments):
     evaluation = ru.task_set(script.domain, script.eval_split, script.eval_task_ids, script.num_eval_tasks,
                              script.task_seed)
     return train, (evaluation if len(evaluation) else None)
+
+
+def warm_start(script: RetailArguments):
+    config = Path(script.warm_start_config)
+    if not config.exists():
+        config = Path(__file__).parent / "configs" / config
+    if not config.exists():
+        raise ru.RecipeError(f"warm_start_config {script.warm_start_config!r} is neither a file nor a config in "
+                             f"{Path(__file__).parent / 'configs'}")
+    return ru.default_warm_start_checkpoint(config)
 
 
 def resume_point(args) -> str | None:
@@ -133,7 +146,7 @@ def main(argv: list[str] | None = None, callbacks: tuple = ()) -> dict:
     args.env_id = ru.env_id_for(script.domain, args.env_id)
     env_factory = partial(gymnasium.make, args.env_id, **ru.resolve_env_kwargs(args.env_kwargs))
     ru.probe_environment(env_factory, train[0])
-    model_path = model_args.model_name_or_path or ru.default_warm_start_checkpoint()
+    model_path = model_args.model_name_or_path or warm_start(script)
     model, tokenizer, model_path = ru.load_model(model_path, attn, model_args.dtype)
 
     callback = make_callback(args.output_dir)

@@ -6,9 +6,13 @@ Every run is the default main job (`grpo_retail.py --config configs/tiny_cpu.yam
 seed; the control is the same run with `learning_rate 0` (same rollouts, no weight change). The metric is the mean
 sampled (temperature 1) episode reward on the config's training tasks, `--episodes` episodes (rounded up to whole
 trials per task), with the config's budgets: once for the warm start per seed ("before") and once for each run's
-final model ("after"), each evaluation with its own sampling seed. Held-out: pass^1 on the first
-`--heldout_tasks` tasks of the test split, for the warm start and for each GRPO run. Runs and evaluations are
-separate processes (`--jobs` at a time, the cores split between them). Writes `study.json` and `study.png`.
+final model ("after"), each evaluation with its own sampling seed. Held-out: pass^1..pass^k on the first
+`--heldout_tasks` tasks of each `--heldout_splits` split (tau2's test, synth-test), for the start model and for
+each GRPO and control run. Runs and evaluations are separate processes (`--jobs` at a time, the cores split between
+them). Writes `study.json` and `study.png`.
+
+    python recipes/learning_study.py --config recipes/configs/synth_tiny_cpu.yaml --train_tasks 8 \
+        --heldout_splits synth-test test --heldout_tasks 40 --model_name_or_path outputs/sft-synth
 """
 
 from __future__ import annotations
@@ -37,7 +41,15 @@ class StudyArguments:
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2], metadata={"help": "One GRPO + one control per seed."})
     max_steps: int | None = field(default=None, metadata={"help": "GRPO steps per run (default: the config's)."})
     episodes: int = field(default=64, metadata={"help": "Episodes per before/after evaluation (at least)."})
-    heldout_tasks: int = field(default=10, metadata={"help": "Test-split tasks for held-out pass^1 (0: skip)."})
+    train_tasks: int | None = field(default=None, metadata={
+        "help": "With a config that names no task_ids: evaluate on the first N tasks of its training set."})
+    heldout_splits: list[str] = field(default_factory=lambda: ["test"], metadata={
+        "help": "Held-out splits for pass^k: tau2's test, synth-test (under the config's task_seed), ..."})
+    heldout_tasks: int = field(default=10, metadata={"help": "Tasks of each held-out split (0: skip held-out)."})
+    heldout_trials: int = field(default=1, metadata={"help": "Trials per held-out task (pass^1..pass^k)."})
+    control_runs: bool = field(default=True, metadata={
+        "help": "Train the learning_rate 0 controls. False: the start checkpoint stands in for each control's final "
+                "model (a run at learning rate 0 leaves the weights unchanged); only the controls' curves are lost."})
     jobs: int = field(default=2, metadata={"help": "Processes at a time; each gets cores / jobs threads."})
     timeout_s: float = field(default=3600.0, metadata={"help": "Time limit of one run or evaluation process."})
     output_dir: str = field(default="outputs/learning-study", metadata={"help": "Where runs, evals and results go."})
@@ -46,26 +58,16 @@ class StudyArguments:
 
 
 def eval_command(study: StudyArguments, cfg, model: str, out: Path, seed: int, tasks: list[str] | None,
-                 trials: int) -> list[str]:
+                 trials: int, split: str = "test") -> list[str]:
+    """Evaluate `model` on the named `tasks`, or (held-out) on the first `heldout_tasks` tasks of `split`."""
     script, args = cfg
-    selection = ["--split", "train", "--task_ids", *tasks] if tasks else ["--split", "test", "--num_tasks",
-                                                                          str(study.heldout_tasks)]
+    selection = ["--task_ids", *tasks] if tasks else ["--split", split, "--num_tasks", str(study.heldout_tasks),
+                                                      "--task_seed", str(script.task_seed)]
     return [sys.executable, str(HERE / "eval_retail.py"), "--model_name_or_path", model, "--domain", script.domain,
             *selection, "--num_trials", str(trials), "--env_id", args.env_id, "--env_kwargs", json.dumps(args.env_kwargs),
             "--max_turns", str(args.max_turns), "--max_new_tokens_per_turn", str(args.max_new_tokens_per_turn),
             "--max_episode_tokens", str(args.max_episode_tokens), "--temperature", "1.0", "--seed", str(seed),
             "--tasks_per_batch", str(len(tasks) if tasks else 4), "--use_cpu", "true", "--output_dir", str(out)]
-
-
-def train_command(study: StudyArguments, model: str, out: Path, seed: int, lr: float | None) -> list[str]:
-    cmd = [sys.executable, str(HERE / "grpo_retail.py"), "--config", study.config, "--model_name_or_path", model,
-           "--seed", str(seed), "--output_dir", str(out), "--overwrite_output_dir", "true", "--eval_strategy", "no",
-           "--eval_on_start", "false", "--save_strategy", "no", "--disable_tqdm", "true"]
-    if lr is not None:
-        cmd += ["--learning_rate", str(lr)]
-    if study.max_steps is not None:
-        cmd += ["--max_steps", str(study.max_steps)]
-    return cmd
 
 
 def run_jobs(jobs: list[tuple[str, list[str], Path]], study: StudyArguments) -> None:
@@ -101,37 +103,41 @@ def main(argv: list[str] | None = None) -> dict:
 
     (study,) = HfArgumentParser(StudyArguments).parse_args_into_dataclasses(argv)
     script, args, model_args = grpo_retail.parse_args(["--config", study.config, "--output_dir", study.output_dir])
-    if not script.task_ids:
-        raise ru.RecipeError(f"{study.config} names no task_ids: the study evaluates on a fixed set of tasks")
-    tasks = ru.resolve_task_ids(script.domain, script.train_split, script.task_ids)
+    if not script.task_ids and not study.train_tasks:
+        raise ru.RecipeError(f"{study.config} names no task_ids: the study evaluates on a fixed set of tasks "
+                             "(or pass --train_tasks N for the first N of its training set)")
+    tasks = [r["task_id"] for r in ru.task_set(script.domain, script.train_split, script.task_ids,
+                                               None if script.task_ids else study.train_tasks, script.task_seed)]
     trials = math.ceil(study.episodes / len(tasks))
-    model = str(study.model_name_or_path or model_args.model_name_or_path or ru.default_warm_start_checkpoint())
+    model = str(study.model_name_or_path or model_args.model_name_or_path or grpo_retail.warm_start(script))
     out, cfg = Path(study.output_dir), (script, args)
     print(f"study: {len(study.seeds)} seeds x (GRPO, control lr=0), {len(tasks)} tasks x {trials} trials per "
           f"evaluation, start {model}", flush=True)
 
-    jobs = []
+    def heldout(name: str, checkpoint: str) -> list:
+        return [(f"held-out {split} {name}", eval_command(study, cfg, checkpoint, out / f"heldout-{split}-{name}", 0,
+                                                          None, study.heldout_trials, split),
+                 out / f"heldout-{split}-{name}.log") for split in study.heldout_splits if study.heldout_tasks]
+
+    jobs = heldout("before", model)
     for s in study.seeds:
         jobs += [(f"before seed {s}", eval_command(study, cfg, model, out / f"before-{s}", 100 + s, tasks, trials),
                   out / f"before-{s}.log"),
-                 (f"grpo seed {s}", train_command(study, model, out / f"grpo-{s}", s, None), out / f"grpo-{s}.log"),
-                 (f"control seed {s}", train_command(study, model, out / f"control-{s}", s, 0.0),
-                  out / f"control-{s}.log")]
-    if study.heldout_tasks:
-        jobs.append(("held-out before", eval_command(study, cfg, model, out / "heldout-before", 0, None, 1),
-                     out / "heldout-before.log"))
+                 (f"grpo seed {s}", train_command(study, model, out / f"grpo-{s}", s, None), out / f"grpo-{s}.log")]
+        if study.control_runs:
+            jobs.append((f"control seed {s}", train_command(study, model, out / f"control-{s}", s, 0.0),
+                         out / f"control-{s}.log"))
     run_jobs(jobs, study)
     jobs = []
     for s in study.seeds:
+        control = str(out / f"control-{s}") if study.control_runs else model
         jobs += [(f"after grpo seed {s}", eval_command(study, cfg, str(out / f"grpo-{s}"), out / f"after-grpo-{s}",
                                                       200 + s, tasks, trials), out / f"after-grpo-{s}.log"),
-                 (f"after control seed {s}", eval_command(study, cfg, str(out / f"control-{s}"),
-                                                         out / f"after-control-{s}", 300 + s, tasks, trials),
-                  out / f"after-control-{s}.log")]
-        if study.heldout_tasks:
-            jobs.append((f"held-out after seed {s}", eval_command(study, cfg, str(out / f"grpo-{s}"),
-                                                                 out / f"heldout-grpo-{s}", 0, None, 1),
-                         out / f"heldout-grpo-{s}.log"))
+                 (f"after control seed {s}", eval_command(study, cfg, control, out / f"after-control-{s}", 300 + s,
+                                                         tasks, trials), out / f"after-control-{s}.log"),
+                 *heldout(f"grpo-{s}", str(out / f"grpo-{s}"))]
+        if study.control_runs:  # else the control's held-out model is the start model, evaluated above
+            jobs += heldout(f"control-{s}", control)
     run_jobs(jobs, study)
     result = collect(study, out, model, tasks, trials)
     ru.write_atomic(out / "study.json", json.dumps(result, indent=2))
@@ -145,8 +151,15 @@ def _reward(path: Path) -> float:
 
 
 def _curve(run: Path) -> list[tuple[int, float]]:
+    if not (run / "metrics.jsonl").exists():  # a control that was not run (control_runs false)
+        return []
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     return [(r["step"], r["episode/reward_mean"]) for r in rows if "episode/reward_mean" in r]
+
+
+def _pass(path: Path) -> dict:
+    res = json.loads((path / "results.json").read_text())
+    return {k: v for k, v in res.items() if k.startswith("pass^")}
 
 
 def shown(path: str) -> str:
@@ -157,27 +170,32 @@ def shown(path: str) -> str:
 
 def collect(study: StudyArguments, out: Path, model: str, tasks: list[str], trials: int) -> dict:
     seeds = []
+    splits = study.heldout_splits if study.heldout_tasks else []
     for s in study.seeds:
         before = _reward(out / f"before-{s}")
         grpo, control = _reward(out / f"after-grpo-{s}"), _reward(out / f"after-control-{s}")
         seeds.append({"seed": s, "before": before, "after_grpo": grpo, "after_control": control,
                       "delta_grpo": grpo - before, "delta_control": control - before,
                       "train_curve_grpo": _curve(out / f"grpo-{s}"), "train_curve_control": _curve(out / f"control-{s}")})
-        if study.heldout_tasks:
-            seeds[-1]["heldout_pass^1_after"] = json.loads((out / f"heldout-grpo-{s}" / "results.json").read_text())["pass^1"]
+        for split in splits:
+            control_eval = f"control-{s}" if study.control_runs else "before"
+            seeds[-1][f"heldout_{split}_grpo"] = _pass(out / f"heldout-{split}-grpo-{s}")
+            seeds[-1][f"heldout_{split}_control"] = _pass(out / f"heldout-{split}-{control_eval}")
 
     def mean(key):
         return sum(r[key] for r in seeds) / len(seeds)
 
     result = {"start_model": shown(model), "config": Path(study.config).name, "tasks": tasks, "trials_per_task": trials,
-              "episodes_per_evaluation": trials * len(tasks), "temperature": 1.0, "seeds": seeds,
-              "mean_delta_grpo": mean("delta_grpo"), "mean_delta_control": mean("delta_control"),
+              "episodes_per_evaluation": trials * len(tasks), "temperature": 1.0, "control_runs": study.control_runs,
+              "seeds": seeds, "mean_delta_grpo": mean("delta_grpo"), "mean_delta_control": mean("delta_control"),
               "mean_before": mean("before"), "mean_after_grpo": mean("after_grpo"),
               "mean_after_control": mean("after_control")}
-    if study.heldout_tasks:
-        result["heldout_tasks"] = study.heldout_tasks
-        result["heldout_pass^1_before"] = json.loads((out / "heldout-before" / "results.json").read_text())["pass^1"]
-        result["heldout_pass^1_after_mean"] = mean("heldout_pass^1_after")
+    if splits:
+        result |= {"heldout_tasks": study.heldout_tasks, "heldout_trials": study.heldout_trials, "heldout": {
+            split: {"before": _pass(out / f"heldout-{split}-before"),
+                    "grpo_pass^1_mean": sum(r[f"heldout_{split}_grpo"]["pass^1"] for r in seeds) / len(seeds),
+                    "control_pass^1_mean": sum(r[f"heldout_{split}_control"]["pass^1"] for r in seeds) / len(seeds)}
+            for split in splits}}
     return result
 
 
@@ -223,10 +241,10 @@ def print_result(result: dict) -> None:
               f"{r['delta_grpo']:+.3f} | {r['delta_control']:+.3f} |")
     print(f"| mean | {result['mean_before']:.3f} | {result['mean_after_grpo']:.3f} | "
           f"{result['mean_after_control']:.3f} | {result['mean_delta_grpo']:+.3f} | {result['mean_delta_control']:+.3f} |")
-    if "heldout_pass^1_before" in result:
-        print(f"\nheld-out pass^1 ({result['heldout_tasks']} test tasks): {result['heldout_pass^1_before']:.3f} before, "
-              f"{result['heldout_pass^1_after_mean']:.3f} after GRPO (mean over seeds)")
-
+    for split, h in result.get("heldout", {}).items():
+        print(f"\nheld-out {split} ({result['heldout_tasks']} tasks x {result['heldout_trials']} trials): pass^1 "
+              f"{h['before']['pass^1']:.3f} before, {h['grpo_pass^1_mean']:.3f} after GRPO, "
+              f"{h['control_pass^1_mean']:.3f} after control (means over seeds)")
 
 if __name__ == "__main__":
     ru.run_main(main)

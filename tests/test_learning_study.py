@@ -28,15 +28,22 @@ def test_study_collects_deltas_per_seed_and_plots(tmp_path):
         write_run(tmp_path, f"after-control-{seed}", control)
         write_run(tmp_path, f"grpo-{seed}", 0.0, curve=[0.1, 0.4])
         write_run(tmp_path, f"control-{seed}", 0.0, curve=[0.2, 0.2])
-        write_run(tmp_path, f"heldout-grpo-{seed}", 0.0, pass1=0.1 * (seed + 1))
-    write_run(tmp_path, "heldout-before", 0.0, pass1=0.0)
+        write_run(tmp_path, f"heldout-test-grpo-{seed}", 0.0, pass1=0.1 * (seed + 1))
+        write_run(tmp_path, f"heldout-test-control-{seed}", 0.0, pass1=0.05)
+    write_run(tmp_path, "heldout-test-before", 0.0, pass1=0.0)
     study = learning_study.StudyArguments(seeds=[0, 1], heldout_tasks=3, output_dir=str(tmp_path))
     result = learning_study.collect(study, tmp_path, str(Path.home() / "cache" / "warm"), ["a", "b"], 5)
     assert result["start_model"] == str(Path("~") / "cache" / "warm")
     assert result["mean_delta_grpo"] == pytest.approx(((0.55 - 0.30) + (0.50 - 0.40)) / 2)
     assert result["mean_delta_control"] == pytest.approx(((0.32 - 0.30) + (0.36 - 0.40)) / 2)
     assert result["episodes_per_evaluation"] == 10 and result["seeds"][1]["train_curve_grpo"] == [(1, 0.1), (2, 0.4)]
-    assert result["heldout_pass^1_before"] == 0.0 and result["heldout_pass^1_after_mean"] == pytest.approx(0.15)
+    heldout = result["heldout"]["test"]
+    assert heldout["before"]["pass^1"] == 0.0 and heldout["grpo_pass^1_mean"] == pytest.approx(0.15)
+    assert heldout["control_pass^1_mean"] == pytest.approx(0.05)
+    # Without control runs the start model's held-out evaluation stands in for every control's.
+    study.control_runs = False
+    result = learning_study.collect(study, tmp_path, "warm", ["a", "b"], 5)
+    assert result["heldout"]["test"]["control_pass^1_mean"] == 0.0
     learning_study.plot(result, tmp_path / "study.png")
     assert (tmp_path / "study.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -284,3 +284,42 @@ def test_telecom_config_budgets_fit_its_expert_episodes(tiny_checkpoint, tmp_pat
     # Every task needs the user to act on its phone (a gold user action), not the agent alone.
     assert all(any(a.requestor == "user" for a in get_task("telecom", t).evaluation_criteria.actions)
                for t in script.task_ids)
+
+
+def test_synth_config_budgets_fit_the_expert_episodes_of_its_short_tasks(tiny_checkpoint):
+    """The synthesized config's budgets leave room for a perfect agent on its training tasks with up to two writes."""
+    from functools import partial
+
+    from envs import OracleAgent, synth
+    from envs.catalog import row_task
+    from trainer.expert import record_expert_episodes
+    from trainer.rendering import ChatRenderer
+
+    script, args, _ = grpo_retail.parse_args(["--config", str(ROOT / "recipes/configs/synth_tiny_cpu.yaml"),
+                                              "--output_dir", "unused"])
+    assert (script.train_split, script.eval_split) == ("synth-train", "synth-test")
+    rows = [dict(r) for r in ru.task_set("retail", script.train_split, None, 24, script.task_seed)]
+    short = [r for r in rows if len(synth.gold_writes(row_task("retail", r))) <= 2]
+    tokenizer, eos = ru.load_tokenizer(str(tiny_checkpoint()))
+    solved, unsolved = record_expert_episodes(
+        partial(gymnasium.make, args.env_id, **args.env_kwargs), ChatRenderer(tokenizer, eos), short,
+        lambda row: OracleAgent(row_task("retail", row)), args)
+    assert len(short) >= 16 and not unsolved and len(solved) == len(short)
+    assert max(len(e) for e in solved) < args.max_episode_tokens
+
+
+def test_synthesized_splits_train_and_evaluate(tiny_checkpoint, tmp_path):
+    """GRPO on synth-train with synth-test validation, then eval_retail on synth-test: rows carry their tasks."""
+    summary = run([*FAST, "--model_name_or_path", str(tiny_checkpoint()), "--domain", "retail",
+                   "--env_id", "SinkFlex/Tau2Retail-v0", "--train_split", "synth-train", "--num_train_tasks", "2",
+                   "--eval_split", "synth-test", "--num_eval_tasks", "1", "--max_turns", "1", "--max_episode_tokens",
+                   "12288", "--output_dir", str(tmp_path / "run")])
+    assert summary["steps"] == 1
+    episodes = [json.loads(line) for line in (tmp_path / "run" / "episodes.jsonl").read_text().splitlines()]
+    assert {e["row"]["split"] for e in episodes} == {"synth-train", "synth-test"}
+    assert all(e["row"]["task_id"].startswith(e["row"]["split"]) and e["error"] is None for e in episodes)
+    res = eval_retail.main(["--model_name_or_path", str(tiny_checkpoint()), "--split", "synth-test", "--num_tasks", "2",
+                            "--max_turns", "1", "--max_new_tokens_per_turn", "4", "--use_cpu", "true",
+                            "--output_dir", str(tmp_path / "eval")])
+    want = ru.task_set("retail", "synth-test", None, 2, 0)["task_id"]
+    assert res["split"] == "synth-test" and sorted(r["task_id"] for r in res["per_task"]) == sorted(want)

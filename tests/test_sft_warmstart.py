@@ -186,3 +186,11 @@ def test_cached_warm_start_is_built_once_and_atomically(monkeypatch, tmp_path):
     assert again == first and len(calls) == 2 and (again / "model.safetensors").read_bytes() == b"weights"
     assert ru.default_warm_start_checkpoint() == first and len(calls) == 2
     assert [p.name for p in tmp_path.iterdir()] == [first.name]
+
+
+def test_sft_records_synthesized_tasks(tiny_checkpoint, tmp_path):
+    trainer, summary = sft_warmstart.build(["--split", "synth-train", "--num_tasks", "2", "--max_steps", "1",
+                                            "--disable_tqdm", "true", "--model_name_or_path", str(tiny_checkpoint()),
+                                            "--output_dir", str(tmp_path / "run")])
+    assert [t["task_id"] for t in summary["tasks"]] == ru.task_set("retail", "synth-train", None, 2)["task_id"]
+    assert len(trainer.train_dataset) == 2 and all(t["agent_tokens"] > 0 for t in summary["tasks"])
