@@ -67,7 +67,7 @@ def eval_command(study: StudyArguments, cfg, model: str, out: Path, seed: int, t
             *selection, "--num_trials", str(trials), "--env_id", args.env_id, "--env_kwargs", json.dumps(args.env_kwargs),
             "--max_turns", str(args.max_turns), "--max_new_tokens_per_turn", str(args.max_new_tokens_per_turn),
             "--max_episode_tokens", str(args.max_episode_tokens), "--temperature", "1.0", "--seed", str(seed),
-            "--tasks_per_batch", str(len(tasks) if tasks else 4), "--use_cpu", "true", "--output_dir", str(out)]
+            "--tasks_per_batch", str(len(tasks) if tasks else max(1, 16 // trials)), "--use_cpu", "true", "--output_dir", str(out)]
 
 
 def run_jobs(jobs: list[tuple[str, list[str], Path]], study: StudyArguments) -> None:

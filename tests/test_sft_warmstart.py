@@ -189,7 +189,9 @@ def test_cached_warm_start_is_built_once_and_atomically(monkeypatch, tmp_path):
 
 
 def test_sft_records_synthesized_tasks(tiny_checkpoint, tmp_path):
-    trainer, summary = sft_warmstart.build(["--split", "synth-train", "--num_tasks", "2", "--max_steps", "1",
+    """The shipped synthesized config (no task_ids: its split) records the first tasks of synth-train."""
+    trainer, summary = sft_warmstart.build(["--config", str(ROOT / "recipes/configs/sft_synth_cpu.yaml"),
+                                            "--num_tasks", "2", "--max_steps", "1",
                                             "--disable_tqdm", "true", "--model_name_or_path", str(tiny_checkpoint()),
                                             "--output_dir", str(tmp_path / "run")])
     assert [t["task_id"] for t in summary["tasks"]] == ru.task_set("retail", "synth-train", None, 2)["task_id"]

@@ -42,6 +42,7 @@ class ChatRenderer:
                 pass  # unknown template: parse_response falls back to plain-text actions
         self.chat_template = None if is_chat_template_prefix_preserving(tokenizer) else get_training_chat_template(tokenizer)
         self._stub_ids: dict[tuple, list[int]] = {}  # observation_ids' stub renderings, by tools and tool names
+        self._prompt_ids: dict[str, list[int]] = {}  # assistant_ids' generation prompts, by tools
 
     def _ids(self, messages: list[dict], tools: list[dict] | None, add_generation_prompt: bool) -> list[int]:
         ids = self.tokenizer.apply_chat_template(
@@ -89,7 +90,9 @@ class ChatRenderer:
         message = {**message, "tool_calls": [_dict_arguments(c) for c in message.get("tool_calls") or []] or None}
         if message["tool_calls"] is None:
             message.pop("tool_calls")
-        prompt = self._ids([_STUB_USER], tools, add_generation_prompt=True)
+        key = json.dumps(tools, sort_keys=True, default=str)
+        if (prompt := self._prompt_ids.get(key)) is None:  # the tools' rendering: the same for every turn
+            prompt = self._prompt_ids[key] = self._ids([_STUB_USER], tools, add_generation_prompt=True)
         full = self._ids([_STUB_USER, message], tools, add_generation_prompt=False)
         if full[: len(prompt)] != prompt:
             raise RenderError("the chat template renders an assistant turn that does not extend its generation prompt")
