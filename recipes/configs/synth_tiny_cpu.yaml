@@ -1,7 +1,8 @@
-# GRPO on synthesized retail tasks (envs/synth.py): the 600 synth-train tasks (seed 0) the synthesized warm start was
-# SFT-ed on (configs/sft_synth_cpu.yaml, built into the cache folder on first use), evaluated on synth-test: the same
-# intents for customers and orders the policy never saw. Budgets fit the expert episodes of synth-train tasks with
-# up to two writes (12 agent turns, 14.5K tokens with the tiny tokenizer); longer ones are truncated.
+# GRPO on synthesized retail tasks (envs/synth.py): the first 200 of the synth-train tasks (seed 0) the synthesized
+# warm start was SFT-ed on (configs/sft_synth_cpu.yaml, built into the cache folder on first use; 12 rounds draw 24
+# of them), evaluated on synth-test: the same intents for customers and orders the policy never saw. The budgets
+# fit the expert episodes of synth-train tasks with up to two writes (12 agent turns, 14.1K tokens with the tiny
+# tokenizer; a test checks it); longer ones are truncated.
 #     accelerate launch recipes/grpo_retail.py --config recipes/configs/synth_tiny_cpu.yaml
 model_name_or_path: null            # null = the result of warm_start_config (cache folder)
 warm_start_config: sft_synth_cpu.yaml
@@ -10,7 +11,7 @@ dtype: float32
 
 domain: retail
 train_split: synth-train
-num_train_tasks: 600
+num_train_tasks: 200
 eval_split: synth-test
 num_eval_tasks: 16
 task_seed: 0
