@@ -70,6 +70,17 @@ def eval_command(study: StudyArguments, cfg, model: str, out: Path, seed: int, t
             "--tasks_per_batch", str(len(tasks) if tasks else max(1, 16 // trials)), "--use_cpu", "true", "--output_dir", str(out)]
 
 
+def train_command(study: StudyArguments, model: str, out: Path, seed: int, lr: float | None) -> list[str]:
+    cmd = [sys.executable, str(HERE / "grpo_retail.py"), "--config", study.config, "--model_name_or_path", model,
+           "--seed", str(seed), "--output_dir", str(out), "--overwrite_output_dir", "true", "--eval_strategy", "no",
+           "--eval_on_start", "false", "--save_strategy", "no", "--disable_tqdm", "true"]
+    if lr is not None:
+        cmd += ["--learning_rate", str(lr)]
+    if study.max_steps is not None:
+        cmd += ["--max_steps", str(study.max_steps)]
+    return cmd
+
+
 def run_jobs(jobs: list[tuple[str, list[str], Path]], study: StudyArguments) -> None:
     """Run `(name, command, log)` jobs, `study.jobs` at a time; a job that fails or times out stops the study."""
     threads = max(1, (os.cpu_count() or 1) // study.jobs)
