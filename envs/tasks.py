@@ -103,6 +103,7 @@ def split_ids(domain: str, split: str) -> tuple[str, ...]:
 
 def load_tasks(domain: str = "retail", split: str = "train"):
     """The task ids of a tau2 domain split as a ``datasets.Dataset``; each row is a valid ``reset`` ``options``.
+    ``envs.load_tasks`` (``envs.catalog``) also gives the synthesized splits.
 
     Columns: ``task_id``, and ``domain`` (checked by ``reset``) and ``split`` (informational) for logging.
     """
