@@ -12,6 +12,7 @@ from tau2.data_model.tasks import Task
 from envs import synth
 from envs.tasks import domain_data, get_task, split_ids
 
+
 def load_tasks(domain: str = "retail", split: str = "train", n: int | None = None, seed: int = 0):
     """The tasks of ``split`` as a ``datasets.Dataset``; each row is a valid ``reset`` ``options``.
 

@@ -30,7 +30,14 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
-from tau2.data_model.tasks import Action, Description, EvaluationCriteria, StructuredUserInstructions, Task, UserScenario
+from tau2.data_model.tasks import (
+    Action,
+    Description,
+    EvaluationCriteria,
+    StructuredUserInstructions,
+    Task,
+    UserScenario,
+)
 from tau2.environment.toolkit import ToolType
 from tau2.user.base import STOP
 
