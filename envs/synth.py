@@ -92,11 +92,11 @@ def customer_pool(split: str) -> tuple[str, ...]:
     """The customers a synthesized split draws from (sorted user ids; disjoint between the two splits)."""
     _check_split(split)
     users = domain_data(DOMAIN).pristine_db.users
-    held_out = tau2_customers("test")
-    in_tau2 = held_out | tau2_customers("train")
+    in_tau2 = tau2_customers("test") | tau2_customers("train")
+    test_pool = {u for u in users if u not in in_tau2 and _test_bucket(u)}
     if split == "synth-test":
-        return tuple(sorted(u for u in users if u not in in_tau2 and _test_bucket(u)))
-    return tuple(sorted(u for u in users if u not in held_out and not (u not in in_tau2 and _test_bucket(u))))
+        return tuple(sorted(test_pool))
+    return tuple(sorted(set(users) - test_pool - tau2_customers("test")))
 
 
 # ------------------------------------------------------------------------------------------ blueprints
