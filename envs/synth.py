@@ -200,18 +200,19 @@ def _refund_method(plan: Plan, order, difference: float):
     can pay ``difference`` (a gift card must hold it). None when neither can."""
     original = order.payment_history[0].payment_method_id if order.payment_history else None
     card = _gift_card(plan.user)
+    card_id = card.id if card is not None else None
     options = [(original, "the original payment method of that order")] if original in plan.user.payment_methods else []
-    if card is not None and card.id != original:
-        options.append((card.id, "your gift card"))
-    options = [o for o in options if o[0] != getattr(card, "id", None)
-               or card.balance - plan.gift_card_spent >= max(difference, 0.0)]
+    if card_id not in (None, original):
+        options.append((card_id, "your gift card"))
+    if card_id is not None and card.balance - plan.gift_card_spent < max(difference, 0.0):
+        options = [o for o in options if o[0] != card_id]
     if not options:
         return None
     choice = _pick(plan.rng, options)
-    if choice[0] == getattr(card, "id", None):
+    if choice[0] == card_id:
         plan.gift_card_spent += max(difference, 0.0)
-    if choice[1] == "your gift card":  # its id is in the user's details only
-        plan.need_user_details()
+        if card_id != original:  # the gift card's id is in the user's details only
+            plan.need_user_details()
     return choice
 
 
