@@ -29,6 +29,11 @@ import recipe_utils as ru  # noqa: E402
 class EvalArguments:
     model_name_or_path: str | None = field(default=None, metadata={"help": "Checkpoint; default the tiny SinkMoe."})
     attn_implementation: str = field(default="sink_flex", metadata={"help": "eager, sdpa, flex_attention, sink_flex."})
+    dtype: str = field(default="auto", metadata={
+        "help": "Weights' dtype: auto (the checkpoint's), float32, bfloat16 or float16. bf16/fp16 weights run without "
+                "autocast."})
+    action_format: str = field(default="tools", metadata={
+        "help": "tools (the chat template's tool calls; refused at start if TRL cannot parse them) or text."})
     domain: str = field(default="retail", metadata={"help": "tau2 domain."})
     split: str = field(default="test", metadata={
         "help": "Task split to evaluate on: tau2's (test, train, base) or synth-test / synth-train (need num_tasks)."})
@@ -57,7 +62,8 @@ def trainer_config(a: EvalArguments, workdir: str):
         max_new_tokens_per_turn=a.max_new_tokens_per_turn, max_episode_tokens=a.max_episode_tokens,
         temperature=a.temperature, seed=a.seed, use_cpu=a.use_cpu, report_to="none", log_episodes_steps=1,
         num_generations=max(2, group), num_generations_eval=group, per_device_train_batch_size=max(2, group),
-        per_device_eval_batch_size=group * a.tasks_per_batch, disable_tqdm=False, bf16=False,
+        per_device_eval_batch_size=group * a.tasks_per_batch, disable_tqdm=False, action_format=a.action_format,
+        bf16=False,  # no autocast: an evaluation runs in the dtype the weights were loaded in (--dtype)
     )
 
 
@@ -68,14 +74,20 @@ def evaluate(a: EvalArguments) -> dict:
 
     if a.num_trials < 1 or (a.num_tasks is not None and a.num_tasks < 1):
         raise ru.RecipeError("num_trials and num_tasks must be >= 1")
+    dtype = ru.check_dtype(a.dtype)
     attn = ru.check_attn_implementation(a.attn_implementation)
     tasks = ru.task_set(a.domain, a.split, a.task_ids, a.num_tasks, a.task_seed)
     with tempfile.TemporaryDirectory() as workdir:
-        args = trainer_config(a, workdir)
+        try:
+            args = trainer_config(a, workdir)
+        except ValueError as e:
+            raise ru.RecipeError(str(e)) from e
         args.env_id = ru.env_id_for(a.domain, args.env_id)
         env_factory = partial(gymnasium.make, args.env_id, **ru.resolve_env_kwargs(args.env_kwargs))
         ru.probe_environment(env_factory, tasks[0])
-        model, tokenizer, path = ru.load_model(a.model_name_or_path, attn)
+        model_path = str(ru.resolve_model_path(a.model_name_or_path) or ru.default_tiny_checkpoint())
+        ru.check_action_format(model_path, a.action_format)
+        model, tokenizer, path = ru.load_model(model_path, attn, dtype)
         trainer = MultiTurnGRPOTrainer(model, args=args, env_factory=env_factory, train_dataset=tasks,
                                        eval_dataset=tasks, processing_class=tokenizer)
         logged = trainer.evaluate()
@@ -101,7 +113,7 @@ def results(a: EvalArguments, path: str, attn: str, episodes: list[dict], logged
                      **{f"pass^{j}": pass_hat_k(len(rewards), successes, j) for j in range(1, k + 1)}})
     n = len(rows)
     return {
-        "model": path, "attn_implementation": attn, "domain": a.domain, "split": a.split, "tasks": n, "trials": k,
+        "model": path, "attn_implementation": attn, "dtype": a.dtype, "domain": a.domain, "split": a.split, "tasks": n, "trials": k,
         "reward_mean@1": sum(r["reward_mean"] for r in rows) / n,
         **{f"pass^{j}": sum(r[f"pass^{j}"] for r in rows) / n for j in range(1, k + 1)},
         "trainer_logged_val_reward_mean@1": logged.get("eval_traces/val_reward_mean@1"),

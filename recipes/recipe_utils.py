@@ -165,6 +165,27 @@ def check_attn_implementation(name: str | None) -> str:
     return name
 
 
+DTYPES = ("auto", "float32", "bfloat16", "float16")
+
+
+def check_dtype(dtype: str | None) -> str:
+    if dtype not in (None, *DTYPES):
+        raise RecipeError(f"unknown dtype {dtype!r}; choose one of {', '.join(DTYPES)}")
+    return dtype or "auto"
+
+
+def check_action_format(name_or_path: str, action_format: str) -> None:
+    """Before any weights load: with tool actions, the checkpoint's chat template must carry tool calls."""
+    from trainer.rendering import ToolFormatError, check_tool_template
+
+    if action_format == "text":
+        return
+    try:
+        check_tool_template(load_tokenizer(name_or_path)[0])
+    except ToolFormatError as e:
+        raise RecipeError(str(e)) from e
+
+
 def load_model(name_or_path: str | None, attn_implementation: str, dtype: str | None = None):
     """(model, tokenizer, resolved path); any loading failure becomes a RecipeError naming the checkpoint."""
     import modeling_sinkmoe  # noqa: F401  (registers sinkmoe and sink_flex)

@@ -14,6 +14,7 @@ import torch
 from trl import GRPOConfig
 
 TURN_TRUNCATION_MODES = ("end", "continue")
+ACTION_FORMATS = ("tools", "text")
 
 
 @dataclass
@@ -40,6 +41,14 @@ class MultiTurnGRPOConfig(GRPOConfig):
             "help": "What a turn that hits `max_new_tokens_per_turn` without an end-of-turn token does: 'end' "
             "truncates the episode; 'continue' closes the turn with an (unmasked-from-loss) end-of-turn token and "
             "sends the text to the env as the action."
+        },
+    )
+    action_format: str = field(
+        default="tools",
+        metadata={
+            "help": "'tools': the agent calls tools in its chat template's tool-call format, parsed by TRL's response "
+            "parser; a template TRL cannot parse tool calls from (or that drops them when rendering) is an error at "
+            "start. 'text': every agent turn is plain text and the prompt lists no tools (chosen explicitly)."
         },
     )
     mask_truncated_episodes: bool = field(
@@ -156,6 +165,8 @@ class MultiTurnGRPOConfig(GRPOConfig):
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.turn_truncation not in TURN_TRUNCATION_MODES:
             raise ValueError(f"turn_truncation must be one of {TURN_TRUNCATION_MODES}, got {self.turn_truncation!r}")
+        if self.action_format not in ACTION_FORMATS:
+            raise ValueError(f"action_format must be one of {ACTION_FORMATS}, got {self.action_format!r}")
         if self.max_packed_tokens is not None and self.max_packed_tokens < 1:
             raise ValueError(f"max_packed_tokens must be >= 1 or None, got {self.max_packed_tokens}")
         if self.log_episodes_steps < 0 or self.reward_window < 1:

@@ -6,7 +6,8 @@ suffix that follows an assistant turn: render `[stub user, stub assistant]` and 
 ids after the stub's end-of-turn token (the same trick as TRL's tool loop, generalized to user and system messages).
 This needs a prefix-preserving template; templates that are not (Qwen3 thinking, gpt-oss) are swapped for TRL's
 training template. Parsing goes through `trl.chat_template_utils.parse_response` with the tokenizer's response
-template, set by `add_response_schema` for the known families. Nothing here generates or steps an env.
+template, set by `add_response_schema` for the known families; a template with no parser, or one that drops tool
+calls when rendering, is refused unless plain-text actions are asked for. Nothing here generates or steps an env.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from trl.chat_template_utils import (
     get_training_chat_template,
     is_chat_template_prefix_preserving,
     parse_response,
+    supports_tool_calling,
 )
 
 _STUB_USER = {"role": "user", "content": "stub"}
@@ -28,18 +30,25 @@ class RenderError(ValueError):
     """The chat template cannot render an observation as a suffix of the episode so far."""
 
 
-class ChatRenderer:
-    """Renders and parses chat turns as token ids for one tokenizer (and its chat template)."""
+class ToolFormatError(ValueError):
+    """The checkpoint's chat template cannot carry tool calls, and plain-text actions were not asked for."""
 
-    def __init__(self, tokenizer, end_of_turn_ids: list[int], chat_template_kwargs: dict | None = None):
+
+class ChatRenderer:
+    """Renders and parses chat turns as token ids for one tokenizer (and its chat template).
+
+    `action_format="tools"` (the default) needs a template that renders tool calls and a response parser for it;
+    `"text"` renders prompts without tools and takes every sampled turn as plain text.
+    """
+
+    def __init__(self, tokenizer, end_of_turn_ids: list[int], chat_template_kwargs: dict | None = None,
+                 action_format: str = "tools"):
         self.tokenizer = tokenizer
         self.end_of_turn_ids = list(end_of_turn_ids)
         self.kwargs = dict(chat_template_kwargs or {})
-        if getattr(tokenizer, "response_template", None) is None and getattr(tokenizer, "response_schema", None) is None:
-            try:
-                add_response_schema(tokenizer)
-            except ValueError:
-                pass  # unknown template: parse_response falls back to plain-text actions
+        self.text_actions = action_format == "text"
+        if not self.text_actions:
+            check_tool_template(tokenizer)
         self.chat_template = None if is_chat_template_prefix_preserving(tokenizer) else get_training_chat_template(tokenizer)
         self._stub_ids: dict[tuple, list[int]] = {}  # observation_ids' stub renderings, by tools and tool names
         self._prompt_ids: dict[str, list[int]] = {}  # assistant_ids' generation prompts, by tools
@@ -47,7 +56,8 @@ class ChatRenderer:
     def _ids(self, messages: list[dict], tools: list[dict] | None, add_generation_prompt: bool) -> list[int]:
         ids = self.tokenizer.apply_chat_template(
             messages,
-            tools=tools or None,  # `or None`: some templates render tool boilerplate for tools=[]
+            # `or None`: some templates render tool boilerplate for tools=[]
+            tools=None if self.text_actions else tools or None,
             chat_template=self.chat_template,
             add_generation_prompt=add_generation_prompt,
             tokenize=True,
@@ -104,11 +114,38 @@ class ChatRenderer:
 
     def parse(self, ids: list[int], prefix: list[int], tools: list[dict] | None) -> dict[str, Any]:
         """Sampled `ids` (after `prefix`) as an assistant message; unparsable tool calls come back as plain text."""
+        if self.text_actions:
+            return {"role": "assistant", "content": self.tokenizer.decode(ids, skip_special_tokens=True)}
         message = parse_response(self.tokenizer, ids, prefix=prefix, tools=tools or None)
         message = {"role": "assistant", **message}
         if not message.get("tool_calls"):
             message.pop("tool_calls", None)
         return message
+
+
+def check_tool_template(tokenizer) -> None:
+    """Give `tokenizer` TRL's response parser for its template; raise ToolFormatError when the template has none or
+    drops tool calls when rendering (an agent could then never call a tool, and every episode would score 0)."""
+    name = getattr(tokenizer, "name_or_path", "") or type(tokenizer).__name__
+    template = tokenizer.chat_template
+    if not isinstance(template, str) or not template.strip():
+        problem = "it has no chat template"
+    elif not supports_tool_calling(tokenizer):
+        problem = "its chat template does not render tool calls and tool results"
+    elif getattr(tokenizer, "response_template", None) is None and getattr(tokenizer, "response_schema", None) is None:
+        try:
+            add_response_schema(tokenizer)
+            return
+        except ValueError:
+            first_line = template.strip().splitlines()[0][:60]
+            problem = f"TRL has no tool-call parser for its chat template (it starts {first_line!r})"
+    else:
+        return
+    raise ToolFormatError(
+        f"checkpoint {name!r} cannot call tools: {problem}; use a checkpoint whose template TRL parses (Qwen2.5/Qwen3, "
+        "Llama 3.1/3.2, gpt-oss, GLM-4.5, ...: trl.chat_template_utils.add_response_schema) or set a response "
+        "parser on its tokenizer, or pass --action_format text to run with plain-text actions and no tools"
+    )
 
 
 def _dict_arguments(call: dict) -> dict:

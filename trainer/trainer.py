@@ -128,7 +128,8 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
         for default, ours in ((ProgressCallback, _StepLines), (PrinterCallback, _StepPrinter)):
             if self.pop_callback(default) is not None:
                 self.add_callback(ours)
-        self.renderer = ChatRenderer(adapter.tokenizer(self), adapter.end_of_turn_ids(self), args.chat_template_kwargs)
+        self.renderer = ChatRenderer(adapter.tokenizer(self), adapter.end_of_turn_ids(self), args.chat_template_kwargs,
+                                     action_format=args.action_format)
         generate = functools.partial(adapter.generate, self)
         if args.rollout_kv_cache and adapter.hf_generation_is_local(self):
             generate = CachedGenerate(functools.partial(adapter.generation_model, self), adapter.generation_config(self),
