@@ -2,13 +2,14 @@
 
 The defaults of the inherited loss fields are set to the paper's objective (DESIGN.md, "Trainer"): DAPO token-sum
 normalization, token-level clipped ratio, plain k3 KL without the importance-sampling correction, group-normalized
-advantages, no MoE load-balancing term. It leaves generation settings (temperature, vLLM, ...) to GRPOConfig.
+advantages, no MoE load-balancing term. It leaves generation settings (temperature, vLLM, ...) to GRPOConfig, and
+refuses the GRPOConfig fields whose TRL meaning the multi-turn rollout replaces (`REFUSED_GRPO_FIELDS`).
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import torch
 from trl import GRPOConfig
@@ -16,10 +17,70 @@ from trl import GRPOConfig
 TURN_TRUNCATION_MODES = ("end", "continue")
 ACTION_FORMATS = ("tools", "text")
 
+# Every field GRPOConfig adds to TrainingArguments is in exactly one of the two tables below, so that a TRL setting
+# either means here what it means in TRL or is an error (tests/test_trainer_config.py walks the fields, so a TRL
+# upgrade that adds one fails there until it is classified).
+#
+# Refused: the multi-turn rollout replaces what they control, so a value other than TRL's default is a ValueError
+# naming what to use instead.
+REFUSED_GRPO_FIELDS: dict[str, str] = {
+    # TRL's cap on a whole completion; here the cap of one generate call (one turn), set from max_new_tokens_per_turn.
+    "max_completion_length": "use max_new_tokens_per_turn (per turn) and max_episode_tokens (per episode)",
+    # TRL masks a completion whose last token is not an end of turn, which misses the episodes a budget ended
+    # between turns (max_turns, max_episode_tokens): their last sampled turn was closed.
+    "mask_truncated_completions": "use mask_truncated_episodes (every episode a budget ended gets no loss tokens)",
+    # Caps TRL's own tool loop, which never runs: the rollout passes no `tools`, the env executes the calls.
+    "max_tool_calling_iterations": "use max_turns (agent turns per episode)",
+    # The rollout's KV cache hands generate its own cache, which transformers refuses next to a cache_implementation.
+    "cache_implementation": "the rollout keeps its own KV cache; set rollout_kv_cache=False to use TRL's generate "
+    "with cache_implementation",
+}
+# Values of a refused field that are not an error besides TRL's default.
+_ALSO_ACCEPTED = {
+    # This class's own value, carried by a copy of an initialized config (`dataclasses.replace`, a dict of it).
+    "max_completion_length": lambda cfg, value: value == cfg.max_new_tokens_per_turn,
+    # Without the rollout KV cache every turn goes through TRL's generate, which takes it.
+    "cache_implementation": lambda cfg, value: not cfg.rollout_kv_cache,
+}
+_TRL_DEFAULTS = {f.name: f.default for f in fields(GRPOConfig) if f.name in REFUSED_GRPO_FIELDS}
+# Kept: TRL's meaning holds. The rollout generates each turn through TRL's generate path (`_generate_single_turn`:
+# HF with TRL's GenerationConfig, continuous batching, or vLLM with its weight sync), or the KV-cached HF generate
+# with a copy of that GenerationConfig; TRL keeps the sampler (groups of num_generations rows), the rewards and
+# advantages (`env_reward` is the one reward function), the reference model, the loss and the logging.
+KEPT_GRPO_FIELDS: tuple[str, ...] = (
+    # Model loading and the reference model.
+    "model_init_kwargs", "trust_remote_code", "router_aux_loss_coef", "disable_dropout", "cast_lm_head_to_fp32",
+    "sync_ref_model", "ref_model_mixup_alpha", "ref_model_sync_steps",
+    # Batches: TRL's RepeatSampler and generation batch; the rollout runs one generation batch at a time.
+    "num_generations", "num_generations_eval", "shuffle_dataset", "pad_to_multiple_of", "generation_batch_size",
+    "steps_per_generation",
+    # Sampling, per turn (and `temperature` in the training forward too).
+    "temperature", "top_p", "top_k", "min_p", "repetition_penalty", "generation_kwargs",
+    # The rollout's ChatRenderer renders every turn with them.
+    "chat_template_kwargs",
+    # Generation backends (adapter.generation_model enters ZeRO-3 as TRL does).
+    "ds3_gather_for_generation", "use_vllm", "vllm_mode", "vllm_model_impl", "vllm_enable_sleep_mode",
+    "vllm_structured_outputs_regex", "vllm_server_base_url", "vllm_server_host", "vllm_server_port",
+    "vllm_server_timeout", "vllm_group_port", "vllm_gpu_memory_utilization", "vllm_max_model_length",
+    "vllm_tensor_parallel_size", "use_transformers_continuous_batching", "transformers_continuous_batching_config",
+    "use_transformers_paged",
+    # TRL's loss, advantages and importance sampling (the rollout passes vLLM's logprobs and the env mask).
+    "beta", "num_iterations", "epsilon", "delta", "epsilon_high", "sapo_temperature_neg", "sapo_temperature_pos",
+    "vespo_k_pos", "vespo_lambda_pos", "vespo_k_neg", "vespo_lambda_neg", "importance_sampling_level",
+    "reward_weights", "multi_objective_aggregation", "scale_rewards", "loss_type", "top_entropy_quantile",
+    "entropy_coef", "use_adaptive_entropy", "entropy_coef_min", "entropy_coef_max", "entropy_coef_delta",
+    "entropy_target", "vllm_importance_sampling_correction", "vllm_importance_sampling_mode",
+    "vllm_importance_sampling_clip_max", "vllm_importance_sampling_clip_min", "vllm_importance_sampling_cap",
+    "off_policy_mask_threshold", "use_bias_correction_kl",
+    # TRL's completion log: the prompt column is the row's task_id, the completion the decoded episode.
+    "log_completions", "log_multimodal", "num_completions_to_print", "log_unique_prompts", "log_completions_hub_repo",
+)
+
 
 @dataclass
 class MultiTurnGRPOConfig(GRPOConfig):
-    # Budgets. `max_completion_length` (TRL's cap per generate call) is set from `max_new_tokens_per_turn`.
+    # Budgets. They replace TRL's `max_completion_length` (refused when set): TRL applies it to each generate call,
+    # which here is one turn, so it is set from `max_new_tokens_per_turn`.
     max_turns: int = field(
         default=8,
         metadata={"help": "Agent turns per episode; an episode still running after this many is truncated."},
@@ -157,6 +218,7 @@ class MultiTurnGRPOConfig(GRPOConfig):
     )
 
     def __post_init__(self):
+        self._refuse_replaced_grpo_settings()
         if isinstance(self.env_kwargs, str):
             self.env_kwargs = json.loads(self.env_kwargs)
         self.env_kwargs = dict(self.env_kwargs or {})
@@ -187,3 +249,14 @@ class MultiTurnGRPOConfig(GRPOConfig):
             self.bf16 = not self.fp16 and not self.use_cpu and torch.cuda.is_available()
         super().__post_init__()
 
+    def _refuse_replaced_grpo_settings(self) -> None:
+        """One ValueError naming every REFUSED_GRPO_FIELDS field set here, so a run never silently ignores one."""
+        refused = [f"{name}={getattr(self, name)!r} ({instead})" for name, instead in REFUSED_GRPO_FIELDS.items()
+                   if not self._accepts(name, getattr(self, name))]
+        if refused:
+            raise ValueError("MultiTurnGRPOConfig does not take these GRPOConfig settings, which the multi-turn "
+                             "rollout replaces: " + "; ".join(refused))
+
+    def _accepts(self, name: str, value) -> bool:
+        accepted = _ALSO_ACCEPTED.get(name)
+        return value == _TRL_DEFAULTS[name] or (accepted is not None and accepted(self, value))
