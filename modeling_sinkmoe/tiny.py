@@ -2,8 +2,9 @@
 checkpoint" tests. Nothing here downloads anything.
 
 The tokenizer is a byte-level BPE trained on text that installed packages ship (tau2's domain policies and tool
-sources), with TRL's Qwen2.5 chat template, so TRL recognizes it for tool-call parsing. The same call writes the same
-files byte for byte. Usage: `python -m modeling_sinkmoe.tiny OUT_DIR [--arch sinkmoe|gpt_oss|qwen3|llama] [--size tiny|small]`.
+sources), with TRL's Qwen2.5 chat template by default (or another family's TRL template, its special tokens added),
+so TRL recognizes it for tool-call parsing. The same call writes the same files byte for byte. Usage:
+`python -m modeling_sinkmoe.tiny OUT_DIR [--arch sinkmoe|gpt_oss|qwen3|llama] [--size tiny|small] [--template ...]`.
 """
 
 import argparse
@@ -32,6 +33,16 @@ SEED = 0
 # memorize six retail expert episodes well enough to solve them when sampled), the same attention width and layers,
 # so a retail-length forward costs about the same (attention over 7-9K tokens dominates it).
 SIZES = {"tiny": {}, "small": {"hidden_size": 128, "intermediate_size": 128}}
+# Chat-template families, as the real checkpoints ship them: TRL's template file, the special tokens it emits, and
+# the tokens that end an assistant turn (the generation config's eos ids; the first is the tokenizer's eos).
+TEMPLATES = {
+    "qwen2_5": ("qwen2_5.jinja", [], ["<|im_end|>"]),
+    "qwen3": ("qwen3.jinja", [], ["<|im_end|>"]),
+    "gpt_oss": ("gptoss.jinja", ["<|start|>", "<|end|>", "<|return|>", "<|call|>", "<|message|>", "<|channel|>",
+                                 "<|constrain|>"], ["<|return|>", "<|call|>"]),
+    "llama3_1": ("llama3_1.jinja", ["<|begin_of_text|>", "<|start_header_id|>", "<|end_header_id|>", "<|eot_id|>",
+                                    "<|eom_id|>", "<|python_tag|>"], ["<|eot_id|>", "<|eom_id|>"]),
+}
 
 
 def _corpus() -> list[str]:
@@ -46,9 +57,23 @@ def _corpus() -> list[str]:
     return [f.read_text(encoding="utf-8") for f in files] + [chat_template()]
 
 
-def chat_template() -> str:
-    """TRL's Qwen2.5 template, verbatim: `trl.chat_template_utils.add_response_schema` matches it by equality."""
-    return (importlib.resources.files("trl") / "chat_templates/qwen2_5.jinja").read_text(encoding="utf-8")
+def chat_template(family: str = "qwen2_5") -> str:
+    """TRL's template of `family`, verbatim: `trl.chat_template_utils.add_response_schema` matches it by equality."""
+    return (importlib.resources.files("trl") / "chat_templates" / TEMPLATES[family][0]).read_text(encoding="utf-8")
+
+
+def use_template(tokenizer: PreTrainedTokenizerFast, family: str) -> list[int]:
+    """Give `tokenizer` the chat template of `family` and its special tokens; return the end-of-turn ids."""
+    if family not in TEMPLATES:
+        raise ValueError(f"unknown template {family!r}; choose one of {', '.join(TEMPLATES)}")
+    _, specials, ends = TEMPLATES[family]
+    if specials:
+        tokenizer.add_special_tokens({"additional_special_tokens": specials})
+    tokenizer.chat_template = chat_template(family)
+    tokenizer.eos_token = ends[0]
+    if family == "llama3_1":  # the template opens every conversation with it
+        tokenizer.bos_token = "<|begin_of_text|>"
+    return tokenizer.convert_tokens_to_ids(ends)
 
 
 def build_tokenizer(vocab_size: int = VOCAB_SIZE) -> PreTrainedTokenizerFast:
@@ -102,17 +127,20 @@ def tiny_config(arch: str, tokenizer: PreTrainedTokenizerFast, **overrides):
 
 
 def build_tiny_checkpoint(out_dir: str | Path, arch: str = "sinkmoe", seed: int = SEED, size: str = "tiny",
-                          **config_overrides) -> Path:
-    """Write a random-init `arch` checkpoint (of a SinkMoe `size`) plus tokenizer to `out_dir` and return the path."""
+                          template: str = "qwen2_5", **config_overrides) -> Path:
+    """Write a random-init `arch` checkpoint (of a SinkMoe `size`) plus tokenizer with the chat template of `template`
+    to `out_dir` and return the path."""
     if size not in SIZES or (size != "tiny" and arch != "sinkmoe"):
         raise ValueError(f"unknown size {size!r} for {arch}; SinkMoe sizes: {', '.join(SIZES)} (other archs: tiny)")
     out_dir = Path(out_dir)
     tokenizer = build_tokenizer()
+    ends = use_template(tokenizer, template) if template != "qwen2_5" else [tokenizer.eos_token_id]
     config = tiny_config(arch, tokenizer, **{**SIZES[size], **config_overrides})
     torch.manual_seed(seed)
     model = AutoModelForCausalLM.from_config(config, dtype=torch.float32)
     model.generation_config = GenerationConfig(
-        eos_token_id=tokenizer.eos_token_id, pad_token_id=tokenizer.pad_token_id, do_sample=True, max_new_tokens=64
+        eos_token_id=ends if len(ends) > 1 else ends[0], pad_token_id=tokenizer.pad_token_id, do_sample=True,
+        max_new_tokens=64,
     )
     model.save_pretrained(out_dir)
     tokenizer.save_pretrained(out_dir)
@@ -125,8 +153,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--arch", default="sinkmoe", choices=["sinkmoe", "gpt_oss", "qwen3", "llama"])
     parser.add_argument("--seed", type=int, default=SEED)
     parser.add_argument("--size", default="tiny", choices=list(SIZES), help="SinkMoe size")
+    parser.add_argument("--template", default="qwen2_5", choices=list(TEMPLATES), help="chat-template family")
     args = parser.parse_args(argv)
-    path = build_tiny_checkpoint(args.out_dir, args.arch, args.seed, args.size)
+    path = build_tiny_checkpoint(args.out_dir, args.arch, args.seed, args.size, args.template)
     n_params = sum(p.numel() for p in AutoModelForCausalLM.from_pretrained(path).parameters())
     size = sum(f.stat().st_size for f in path.iterdir())
     print(f"wrote a {args.arch} tiny checkpoint to {path}: {n_params:,} parameters, {size / 1e6:.2f} MB on disk")

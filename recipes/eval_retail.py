@@ -91,9 +91,10 @@ def evaluate(a: EvalArguments) -> dict:
         trainer = MultiTurnGRPOTrainer(model, args=args, env_factory=env_factory, train_dataset=tasks,
                                        eval_dataset=tasks, processing_class=tokenizer)
         logged = trainer.evaluate()
+        dtype = str(model.dtype).removeprefix("torch.")
         episodes = [json.loads(line) for line in (Path(workdir) / "episodes.jsonl").read_text().splitlines()]
     res = results(a, path, attn, episodes, logged)
-    res["episodes"] = episodes
+    res["dtype"], res["episodes"] = dtype, episodes  # the dtype the weights ran in
     return res
 
 
@@ -113,7 +114,8 @@ def results(a: EvalArguments, path: str, attn: str, episodes: list[dict], logged
                      **{f"pass^{j}": pass_hat_k(len(rewards), successes, j) for j in range(1, k + 1)}})
     n = len(rows)
     return {
-        "model": path, "attn_implementation": attn, "dtype": a.dtype, "domain": a.domain, "split": a.split, "tasks": n, "trials": k,
+        "model": path, "attn_implementation": attn, "dtype": a.dtype, "action_format": a.action_format,
+        "domain": a.domain, "split": a.split, "tasks": n, "trials": k,
         "reward_mean@1": sum(r["reward_mean"] for r in rows) / n,
         **{f"pass^{j}": sum(r[f"pass^{j}"] for r in rows) / n for j in range(1, k + 1)},
         "trainer_logged_val_reward_mean@1": logged.get("eval_traces/val_reward_mean@1"),
