@@ -1,12 +1,19 @@
-"""Shared pytest setup: offline litellm (imported by tau2), CUDA skips, and tiny checkpoints built once per session."""
+"""Shared pytest setup: offline litellm (imported by tau2), the project's cache folder in a temporary folder of the
+session (so runs share no state and the user's cache is never written), CUDA skips, and checkpoints built once per
+session."""
 
+import atexit
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+os.environ["SINKFLEX_CACHE"] = _CACHE = tempfile.mkdtemp(prefix="sinkflex-test-cache-")
+atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 
 import pytest  # noqa: E402
 import torch  # noqa: E402

@@ -10,12 +10,25 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 import attention_speed  # noqa: E402
 
 
-def test_reports_every_kernel_and_the_ratios(capsys):
+def test_times_each_variant_with_its_inputs_and_reports_them(capsys, monkeypatch):
+    """Each variant runs `repeats` times on the requested shapes: sink_flex with the sinks (and their gradient),
+    sink_flex without, SDPA; the table prints the measured times."""
+    from modeling_sinkmoe import sink_flex
+
+    calls, real = [], sink_flex.sink_flex_attention_forward
+
+    def spy(module, q, k, v, mask, s_aux=None, **kwargs):
+        calls.append((tuple(q.shape), tuple(k.shape), None if s_aux is None else tuple(s_aux.shape)))
+        return real(module, q, k, v, mask, s_aux=s_aux, **kwargs)
+
+    monkeypatch.setattr(sink_flex, "sink_flex_attention_forward", spy)
     (row,) = attention_speed.main(["--lengths", "64", "--heads", "4", "--kv-heads", "2", "--head-dim", "8",
-                                   "--repeats", "1"])
+                                   "--repeats", "2"])
+    q, kv = (1, 4, 64, 8), (1, 2, 64, 8)
+    assert calls == [(q, kv, None)] * 2 + [(q, kv, (4,))] * 2
     assert row["length"] == 64 and all(row[k] > 0 for k in ("sdpa", "sink_flex_no_sinks", "sink_flex_sinks"))
-    assert row["sinks_over_sdpa"] == pytest.approx(row["sink_flex_sinks"] / row["sdpa"], rel=0.05, abs=0.01)
-    assert "| 64 |" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert f"| 64 | {row['sdpa']:.3f} | {row['sink_flex_no_sinks']:.3f} | {row['sink_flex_sinks']:.3f} |" in out
 
 
 def test_bad_shapes_are_refused():

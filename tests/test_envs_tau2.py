@@ -135,12 +135,6 @@ def test_import_and_episode_never_touch_the_network():
 # ------------------------------------------------------------------------------------------ oracle and grading
 
 
-# The default run grades a fixed quarter of retail plus every task with something special (communicate_info,
-# a transfer, calculate, no gold action); ``-m slow`` runs all 114 (about 10 s on a quiet machine).
-_SPECIAL_RETAIL = ("2", "16", "19", "24", "29", "43", "57", "89", "95", "10", "12", "26", "50", "21", "28", "38")
-_RETAIL_SUBSET = sorted({*[str(i) for i in range(0, 114, 4)], *_SPECIAL_RETAIL}, key=int)
-
-
 def _oracle_sweep(env, task_ids):
     failures = {}
     for task_id in task_ids:
@@ -153,11 +147,6 @@ def _oracle_sweep(env, task_ids):
     assert domain_data("retail").pristine_db.model_dump() == registry.get_env_constructor("retail")().tools.db.model_dump()
 
 
-def test_oracle_scores_one_on_retail_subset(env):
-    _oracle_sweep(env, _RETAIL_SUBSET)
-
-
-@pytest.mark.slow
 def test_oracle_scores_one_on_every_attainable_retail_task(env):
     _oracle_sweep(env, load_tasks("retail", "base")["task_id"])
 
@@ -367,14 +356,97 @@ def test_openai_user_unreachable_endpoint_fails_fast_and_clearly():
     assert time.monotonic() - start < 30
 
 
+@pytest.mark.parametrize("served", ["openai/gpt-oss-120b", "Qwen/Qwen3-32B", "gpt-oss-120b", "hosted_vllm/m"])
+def test_openai_user_asks_the_server_for_the_configured_name_verbatim(served):
+    import litellm
+
+    from envs.users import OpenAIUser, litellm_route, resolve_endpoint
+
+    api_base = "http://localhost:8001/v1"
+    user = OpenAIUser(served, api_base)
+    assert user.model == litellm_route(served, "openai") == f"openai/{served}"
+    name, provider, _, base = litellm.get_llm_provider(user.model, api_base=api_base)  # what litellm.completion does
+    assert (name, provider, base) == (served, "openai", api_base) == tuple(user.endpoint)
+    assert user.endpoint == resolve_endpoint(served, "openai", api_base)
+    assert user.endpoint.url == "http://localhost:8001/v1/chat/completions"
+
+
+def test_openai_user_without_provider_takes_a_litellm_route():
+    from envs.users import OpenAIUser, resolve_endpoint
+
+    # The old reading of "openai/gpt-oss-120b": a route, whose one prefix litellm strips.
+    assert OpenAIUser("openai/gpt-oss-120b", "http://h:1/v1", provider=None).endpoint.served_model == "gpt-oss-120b"
+    assert resolve_endpoint("anthropic/claude-x", None).provider == "anthropic"
+    assert resolve_endpoint("anthropic/claude-x", None).url is None  # litellm's own endpoint for that provider
+    with pytest.raises(ValueError, match="litellm cannot route user model 'Qwen/Qwen3-32B'"):
+        OpenAIUser("Qwen/Qwen3-32B", "http://h:1/v1", provider=None)
+
+
+def test_openai_user_posts_the_served_name_to_the_endpoint_url():
+    # A local stand-in for an OpenAI-compatible server records what litellm sends it (no other network).
+    import threading
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    seen = []
+
+    class Server(BaseHTTPRequestHandler):
+        def do_POST(self):
+            body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+            seen.append((self.path, body["model"]))
+            reply = json.dumps({"id": "c", "object": "chat.completion", "created": 0, "model": body["model"],
+                                "choices": [{"index": 0, "finish_reason": "stop",
+                                             "message": {"role": "assistant", "content": "Hi, I need a refund."}}],
+                                "usage": {"prompt_tokens": 1, "completion_tokens": 1, "total_tokens": 2}}).encode()
+            self.send_response(200)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(reply)))
+            self.end_headers()
+            self.wfile.write(reply)
+
+        def log_message(self, *args):
+            pass
+
+    server = ThreadingHTTPServer(("127.0.0.1", 0), Server)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    api_base = f"http://127.0.0.1:{server.server_address[1]}/v1"
+    try:
+        for provider, asked in (("openai", "openai/gpt-oss-120b"), (None, "gpt-oss-120b")):
+            user = make_user("openai", model="openai/gpt-oss-120b", api_base=api_base, provider=provider,
+                             max_retries=0, timeout_s=10)
+            assert user.reset(domain_data("retail").tasks["0"], np.random.default_rng(0)) == "Hi, I need a refund."
+            assert seen[-1] == ("/v1/chat/completions", asked) and user.endpoint.served_model == asked
+            assert user.endpoint.url == f"{api_base}/chat/completions"
+    finally:
+        server.shutdown()
+
+
 def test_hf_user_with_tiny_local_checkpoint(tmp_path):
-    tiny = pytest.importorskip("modeling_sinkmoe.tiny")
+    """The local model plays the user: it is prompted with tau2's scenario and the dialogue with roles flipped (the
+    agent's words as the 'user' turn), and its greedy continuation, decoded, is the user's reply."""
+    from modeling_sinkmoe import tiny
+
     path = tiny.build_tiny_checkpoint(tmp_path / "tiny", arch="llama")
     env = envs.Tau2Env(split="base", user="hf", model=str(path), max_new_tokens=8)
-    obs, _ = env.reset(options={"task_id": "0"})
-    assert obs[1]["role"] == "user" and obs[1]["content"].strip()
+    model, tokenizer, real_generate = env.user.model, env.user.tokenizer, env.user.model.generate
+    seen = []
+
+    def generate(input_ids, **kwargs):
+        output = real_generate(input_ids, **kwargs)
+        seen.append((tokenizer.decode(input_ids[0]), tokenizer.decode(output[0, input_ids.shape[1]:],
+                                                                         skip_special_tokens=True).strip()))
+        return output
+
+    model.generate = generate
+    start, _ = env.reset(options={"task_id": "0"})
     obs, *_ = env.step("What is your name?")
-    assert obs[0]["role"] == "user" and isinstance(obs[0]["content"], str)
+    task = domain_data("retail").tasks["0"]
+    (_, first), (prompt, reply) = seen
+    assert start[1]["content"] == (first or "...") and obs[0]["content"] == (reply or "...")
+    assert str(task.user_scenario.instructions.reason_for_call)[:60] in prompt  # tau2's scenario is the system turn
+    assert "<|im_start|>user\nWhat is your name?<|im_end|>" in prompt  # the agent speaks as the user of its chat
+    assert prompt.endswith("<|im_start|>assistant\n")
+    assert envs.Tau2Env(split="base", user="hf", model=str(path), max_new_tokens=8).reset(
+        options={"task_id": "0"})[0][1]["content"] == start[1]["content"]  # greedy: the same reply again
 
 
 def test_user_simulator_failure_raises_and_ends_the_episode():

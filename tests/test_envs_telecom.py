@@ -234,7 +234,8 @@ def test_openai_user_calls_user_tools_through_tau2s_simulator(monkeypatch):
 def test_hf_user_parses_tool_calls_from_its_chat_template(tmp_path):
     import torch
 
-    tiny = pytest.importorskip("modeling_sinkmoe.tiny")
+    from modeling_sinkmoe import tiny
+
     path = tiny.build_tiny_checkpoint(tmp_path / "tiny", arch="llama")
     env = envs.Tau2Env(domain="telecom", split="base", user="hf", model=str(path), max_new_tokens=8)
     user = env.user

@@ -155,8 +155,9 @@ def test_peft_lora_with_reference(tiny_checkpoint, tmp_path):
 def test_trains_with_sink_flex_attention(tiny_checkpoint, tmp_path):
     from transformers import AttentionInterface
 
-    if "sink_flex" not in AttentionInterface._global_mapping:
-        pytest.skip("modeling_sinkmoe does not register sink_flex yet")
+    import modeling_sinkmoe
+
+    assert AttentionInterface._global_mapping["sink_flex"] is modeling_sinkmoe.sink_flex.sink_flex_attention_forward
     model, tok = load(tiny_checkpoint, attn="sink_flex")
     args = config(tmp_path, learning_rate=5e-2)
     trainer = MultiTurnGRPOTrainer(model, args, env_factory=toy_env, train_dataset=envs.toy_tasks(8),
