@@ -81,9 +81,9 @@ def _rl_sequence(model, device="cpu"):
         for seq, pads in ((150, (0, 7, 30, 12)), (170, (3, 0, 0, 41))):  # prefill of a group, then a second turn
             ids, attn = _padded(seq, pads, seq, device)
             cache = DynamicCache(config=model.config)
-            model(input_ids=ids, attention_mask=attn, past_key_values=cache, use_cache=True)
+            model(input_ids=ids, attention_mask=attn, cache=cache, use_cache=True)
             more, _ = _padded(40, (0, 0, 0, 0), seq + 1, device)
-            model(input_ids=more, attention_mask=torch.cat([attn, torch.ones_like(more)], 1), past_key_values=cache)
+            model(input_ids=more, attention_mask=torch.cat([attn, torch.ones_like(more)], 1), cache=cache)
             lengths |= {seq, seq + 40}
         for seq, pads in ((230, (0, 5, 60, 9)), (301, (0, 0, 0, 0))):  # scoring with the old policy / reference
             model(*_padded(seq, pads, seq, device))
@@ -341,8 +341,8 @@ def test_cached_continuation_on_flex_matches_eager(arch, monkeypatch):
         warnings.filterwarnings("ignore", message=UNCOMPILED)
         for model in (eager, ours):
             cache = model.model.new_cache() if arch == "sinkmoe" else DynamicCache(config=model.config)
-            first = model(input_ids=ids, attention_mask=attn, past_key_values=cache, use_cache=True).logits
-            second = model(input_ids=more, attention_mask=full_attn, past_key_values=cache).logits
+            first = model(input_ids=ids, attention_mask=attn, cache=cache, use_cache=True).logits
+            second = model(input_ids=more, attention_mask=full_attn, cache=cache).logits
             logits.append((first[attn.bool()], second))
     assert cache.get_seq_length() == 190
     for got, want in zip(logits[1], logits[0], strict=True):
