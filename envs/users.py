@@ -13,11 +13,12 @@ including tau2's ``###STOP###``, ``###TRANSFER###`` or ``###OUT-OF-SCOPE###``. E
 from __future__ import annotations
 
 import json
+import os
 import re
 import threading
 import time
 from abc import ABC, abstractmethod
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from tau2.data_model.message import AssistantMessage, SystemMessage, ToolCall, ToolMessage, UserMessage
@@ -363,21 +364,81 @@ def _load_shared(path: str, tokenizer: Any, device: str | None, model_kwargs: di
 # --------------------------------------------------------------------------------------------------- openai
 
 
+OPENAI_COMPATIBLE = ("openai", "hosted_vllm")  # litellm providers that POST to ``{api_base}/chat/completions``
+
+
+class UserEndpoint(NamedTuple):
+    """Where litellm sends a user-simulator request: the name in each request's ``"model"``, litellm's provider and
+    the ``api_base`` (None: that provider's default)."""
+
+    served_model: str
+    provider: str
+    api_base: str | None
+
+    @property
+    def url(self) -> str | None:
+        """The URL the request is POSTed to, for OpenAI-compatible providers (None for others: litellm's own)."""
+        if self.provider not in OPENAI_COMPATIBLE:
+            return None
+        import litellm
+
+        base = (self.api_base or litellm.api_base or os.environ.get("OPENAI_BASE_URL")
+                or os.environ.get("OPENAI_API_BASE") or "https://api.openai.com/v1")
+        return f"{base.rstrip('/')}/chat/completions"
+
+
+def litellm_route(model: str, provider: str | None = "openai") -> str:
+    """The model string litellm is given: ``f"{provider}/{model}"``, or ``model`` itself when ``provider`` is None
+    (``model`` is then a litellm route already, e.g. ``anthropic/claude-sonnet-4-5``)."""
+    return model if provider is None else f"{provider}/{model}"
+
+
+def resolve_endpoint(model: str, provider: str | None = "openai", api_base: str | None = None) -> UserEndpoint:
+    """The endpoint and served model name litellm resolves ``litellm_route(model, provider)`` to, as it does at call
+    time (``litellm.get_llm_provider``), without contacting anything. litellm strips exactly one provider prefix, so
+    with a provider the served name is ``model`` verbatim. ValueError for a route litellm cannot place."""
+    import litellm
+
+    route, quiet = litellm_route(model, provider), litellm.suppress_debug_info
+    litellm.suppress_debug_info = True  # no "Provider List" banner on stdout for a route it cannot place
+    try:
+        served, resolved, _, base = litellm.get_llm_provider(route, api_base=api_base)
+    except Exception as e:  # litellm.BadRequestError: no known provider in the route
+        raise ValueError(f"litellm cannot route user model {route!r}: give its provider (e.g. provider: openai for "
+                         f"an OpenAI-compatible server)") from e
+    finally:
+        litellm.suppress_debug_info = quiet
+    return UserEndpoint(served, resolved, base)
+
+
 class OpenAIUser(UserSimulator):
-    """tau2's own LLM ``UserSimulator`` against any OpenAI-compatible endpoint (e.g. a vLLM server).
+    """tau2's own LLM ``UserSimulator`` against an OpenAI-compatible endpoint (a vLLM or ``transformers serve``
+    server, OpenAI itself) or any provider litellm knows.
+
+    ``model`` is the name the server serves, verbatim (what its ``/v1/models`` lists, e.g. ``openai/gpt-oss-120b``
+    for ``vllm serve openai/gpt-oss-120b``); litellm is given the route ``f"{provider}/{model}"`` and strips exactly
+    that one prefix, so each request asks ``api_base`` for ``model`` itself. ``provider=None``: ``model`` is already
+    a litellm route (``anthropic/...``), for litellm's own routing. ``api_base=None``: the provider's default (for
+    ``openai``: ``OPENAI_BASE_URL`` or api.openai.com). ``api_key=None``: ``"EMPTY"`` with an ``api_base`` (a local
+    server takes any key), else litellm's own lookup (``OPENAI_API_KEY``, ...). ``resolve_endpoint`` tells, without a
+    call, which URL and name a request goes to; ``self.endpoint`` holds it.
 
     Each call gets ``timeout_s``; a failed call is retried ``max_retries`` times with a short backoff, then
     ``UserSimulatorError`` names the endpoint and the last error. (litellm's own retries are turned off so
     the bound is ours.)
     """
 
-    def __init__(self, model: str, api_base: str, api_key: str = "EMPTY", temperature: float = 0.0,
-                 max_retries: int = 2, timeout_s: float = 60.0, backoff_s: float = 0.5, **llm_args: Any):
+    def __init__(self, model: str, api_base: str | None, api_key: str | None = None, provider: str | None = "openai",
+                 temperature: float = 0.0, max_retries: int = 2, timeout_s: float = 60.0, backoff_s: float = 0.5,
+                 **llm_args: Any):
         self.api_base, self.max_retries, self.backoff_s = api_base, max_retries, backoff_s
-        # litellm routes "openai/<name>" with an api_base to any OpenAI-compatible server.
-        self.model = model if model.startswith(("openai/", "hosted_vllm/")) else f"openai/{model}"
-        self.llm_args = {"api_base": api_base, "api_key": api_key, "temperature": temperature, "timeout": timeout_s,
-                         "num_retries": 0, "max_retries": 0, **llm_args}
+        self.endpoint = resolve_endpoint(model, provider, api_base)  # a route litellm cannot place fails here
+        self.model = litellm_route(model, provider)
+        if api_key is None and api_base is not None:
+            api_key = "EMPTY"
+        keys = {"api_base": api_base, "api_key": api_key}
+        self.llm_args = {**{k: v for k, v in keys.items() if v is not None}, "temperature": temperature,
+                         "timeout": timeout_s, "num_retries": 0, "max_retries": 0, **llm_args}
 
     def reset(self, task: Task, rng: np.random.Generator) -> str | dict:
         # With user tools (telecom) tau2's simulator also switches to its tool-use guidelines.
@@ -404,7 +465,8 @@ class OpenAIUser(UserSimulator):
                 if attempt < self.max_retries:
                     time.sleep(self.backoff_s * 2**attempt)
         raise UserSimulatorError(
-            f"user simulator endpoint {self.api_base} (model {self.model}) failed after {self.max_retries + 1} "
+            f"user simulator endpoint {self.endpoint.url or self.api_base} (model {self.endpoint.served_model!r}, "
+            f"litellm route {self.model!r}) failed after {self.max_retries + 1} "
             f"attempts: {type(error).__name__}: {error}"
         ) from error
 

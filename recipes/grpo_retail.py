@@ -4,11 +4,15 @@
     accelerate launch recipes/grpo_retail.py --config recipes/configs/telecom_tiny_cpu.yaml    # telecom: the user acts
     accelerate launch --config_file recipes/accelerate/fsdp2.yaml recipes/grpo_retail.py \
         --config recipes/configs/gpt_oss_20b.yaml
+    python recipes/grpo_retail.py --config recipes/configs/gpt_oss_20b.yaml --dry_run true \
+        --accelerate_config recipes/accelerate/fsdp2.yaml                     # any machine: what the run needs
 
 Every field of the three dataclasses (`RetailArguments`, `MultiTurnGRPOConfig`, TRL's `ModelConfig`) can be set in the
 YAML given with `--config` and overridden on the command line. Without `--config`, `configs/tiny_cpu.yaml` applies.
 `output_dir` ends up with the final model, `metrics.jsonl`, `episodes.jsonl`, `learning_curve.png` and
-`summary.json`. Bad input fails with one `error:` line before training starts.
+`summary.json`. Bad input fails with one `error:` line before training starts. `--dry_run true` prints what the run
+needs (servers and their start commands, the user endpoint, GPUs) and the problems found, without loading weights
+or training (`dry_run.py`).
 """
 
 from __future__ import annotations
@@ -24,7 +28,8 @@ from pathlib import Path
 
 os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
 
-import recipe_utils as ru  # noqa: E402  (the recipes folder is on sys.path when a recipe runs)
+import dry_run  # noqa: E402  (the recipes folder is on sys.path when a recipe runs)
+import recipe_utils as ru  # noqa: E402
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "tiny_cpu.yaml"
 
@@ -48,6 +53,13 @@ class RetailArguments:
         "help": "SFT config (a path, or a name in recipes/configs) whose result, built once into the cache folder, is "
                 "the start model when model_name_or_path is null."})
     overwrite_output_dir: bool = field(default=False, metadata={"help": "Delete a previous run in output_dir first."})
+    dry_run: bool = field(default=False, metadata={
+        "help": "Print the plan (policy model and its vLLM server command, user endpoint and model name, tasks, world "
+                "size, devices) and its problems, then exit without loading weights or training: 0 if none, else "
+                "one error: line (recipes/dry_run.py). Needs no GPU; contacts nothing."})
+    accelerate_config: str | None = field(default=None, metadata={
+        "help": "Dry run only: the accelerate config the run will be launched with (accelerate launch --config_file), "
+                "for its world size and backend; default: WORLD_SIZE or 1. A real run uses its launcher's."})
 
 
 def parse_args(argv: list[str] | None = None):
@@ -138,7 +150,9 @@ def main(argv: list[str] | None = None, callbacks: tuple = ()) -> dict:
     import envs  # noqa: F401  (registers the Gymnasium ids)
     from trainer import MultiTurnGRPOTrainer
 
-    script, args, model_args = parse_args(argv)
+    script, args, model_args, parse_note = dry_run.parse(parse_args, argv)
+    if script.dry_run:
+        return dry_run.report(script, args, model_args, parse_note)
     attn = ru.check_attn_implementation(model_args.attn_implementation)
     ru.check_output_dir(args.output_dir, args.resume_from_checkpoint, script.overwrite_output_dir)
     resume = resume_point(args)

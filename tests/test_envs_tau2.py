@@ -382,6 +382,17 @@ def test_openai_user_without_provider_takes_a_litellm_route():
         OpenAIUser("Qwen/Qwen3-32B", "http://h:1/v1", provider=None)
 
 
+def test_openai_user_on_openai_itself_takes_litellm_defaults(monkeypatch):
+    from envs.users import OpenAIUser
+
+    for name in ("OPENAI_BASE_URL", "OPENAI_API_BASE"):
+        monkeypatch.delenv(name, raising=False)
+    user = OpenAIUser("gpt-4.1-mini", None)  # no api_base, no api_key: litellm's own (OPENAI_API_KEY)
+    assert "api_base" not in user.llm_args and "api_key" not in user.llm_args
+    assert user.endpoint.url == "https://api.openai.com/v1/chat/completions"
+    assert OpenAIUser("m", "http://h:1/v1").llm_args["api_key"] == "EMPTY"  # a local server takes any key
+
+
 def test_openai_user_posts_the_served_name_to_the_endpoint_url():
     # A local stand-in for an OpenAI-compatible server records what litellm sends it (no other network).
     import threading

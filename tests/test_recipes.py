@@ -3,6 +3,7 @@ end-to-end training run (mock domain: short prompts), resume, Ctrl-C, swapped ch
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -61,8 +62,16 @@ def test_config_parses_and_its_env_builds(path, tmp_path):
     assert (args.loss_type, args.importance_sampling_level, args.use_bias_correction_kl) == ("dapo", "token", False)
     assert args.max_completion_length == args.max_new_tokens_per_turn
     import envs  # noqa: F401
+    from envs.users import resolve_endpoint
 
-    gymnasium.make(args.env_id, **args.env_kwargs).close()  # user-simulator settings are valid (no call is made)
+    env = gymnasium.make(args.env_id, **args.env_kwargs)  # user-simulator settings are valid (no call is made)
+    kwargs = args.env_kwargs
+    if kwargs["user"] == "openai":  # the server is asked for the configured (served) name, at the configured URL
+        user = env.unwrapped.user
+        assert user.endpoint == resolve_endpoint(kwargs["model"], kwargs.get("provider", "openai"), kwargs["api_base"])
+        assert user.endpoint.served_model == kwargs["model"]
+        assert user.endpoint.url == f"{kwargs['api_base']}/chat/completions"
+    env.close()
 
 
 @pytest.mark.parametrize("path", [p for p in CONFIGS if "tiny" not in p.stem], ids=lambda p: p.stem)
@@ -85,12 +94,41 @@ def test_gpu_config_lora_targets_exist_in_the_architecture(path, tmp_path, tiny_
     assert found == len(targets) * model.config.num_hidden_layers
 
 
+# What each accelerate config means, and the words of its header comment that promise it.
+ACCELERATE_MEANING = {
+    "cpu": ({"distributed_type": "NO", "num_processes": 1, "use_cpu": True, "mixed_precision": "no"},
+            "One CPU process"),
+    "ddp": ({"distributed_type": "MULTI_GPU", "num_processes": 8, "use_cpu": False, "mixed_precision": "bf16"},
+            "Data parallel on one node"),
+    "fsdp2": ({"distributed_type": "FSDP", "num_processes": 8, "use_cpu": False, "mixed_precision": "bf16",
+               "fsdp_version": 2, "fsdp_state_dict_type": "FULL_STATE_DICT"}, "Full state dict on save"),
+    "zero3": ({"distributed_type": "DEEPSPEED", "num_processes": 8, "use_cpu": False, "mixed_precision": "bf16",
+               "zero_stage": 3, "zero3_save_16bit_model": True}, "16-bit weights gathered on save"),
+}
+
+
 @pytest.mark.parametrize("path", ACCELERATE, ids=lambda p: p.stem)
-def test_accelerate_configs_load(path):
+def test_accelerate_configs_mean_what_their_headers_and_the_gpu_configs_say(path):
+    import dry_run
     from accelerate.commands.config.config_args import load_config_from_file
 
+    want, promise = ACCELERATE_MEANING[path.stem]
     config = load_config_from_file(str(path))
-    assert config.num_processes >= 1 and config.distributed_type is not None
+    got = {"distributed_type": config.distributed_type.value, "num_processes": config.num_processes,
+           "use_cpu": config.use_cpu, "mixed_precision": config.mixed_precision,
+           **(config.fsdp_config or {}), **(config.deepspeed_config or {})}
+    assert {k: got.get(k) for k in want} == want
+    header = path.read_text().split("\ncompute_environment:")[0]
+    assert promise in header
+    if not config.use_cpu:
+        assert f"{config.num_processes} processes = {config.num_processes} GPUs" in " ".join(header.split())
+    plan = dry_run.Plan()  # the dry run reads the same world size from it
+    assert dry_run.accelerate_settings(plan, str(path))[:2] == (config.num_processes, config.use_cpu)
+    for gpu_config in [p for p in CONFIGS if "tiny" not in p.stem]:  # "GPUs: 8 training processes (... fsdp2.yaml"
+        text = " ".join(line.lstrip("# ") for line in gpu_config.read_text().splitlines() if line.startswith("#"))
+        named = re.search(r"GPUs: (\d+) training processes \(num_processes of ([^)]*)\)", text)
+        if path.name in named.group(2):
+            assert int(named.group(1)) == config.num_processes, gpu_config.name
 
 
 @pytest.mark.parametrize(

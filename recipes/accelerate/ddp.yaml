@@ -1,4 +1,5 @@
-# Data parallel on one node: each GPU holds the whole model; rollouts are split across ranks.
+# Data parallel on one node: each GPU holds the whole model; rollouts are split across ranks. 8 processes = 8 GPUs
+# (`accelerate launch --num_processes N` for another count); a vLLM server (policy or user) needs GPUs beyond them.
 compute_environment: LOCAL_MACHINE
 distributed_type: MULTI_GPU
 gpu_ids: all

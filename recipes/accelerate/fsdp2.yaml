@@ -1,5 +1,7 @@
 # FSDP2 (accelerate >= 1.7): parameters, grads and optimizer state sharded; decoder layers wrapped by class
 # (the model's `_no_split_modules`). Full state dict on save so checkpoints load with from_pretrained.
+# 8 processes = 8 GPUs on one node (`accelerate launch --num_processes N` for another count); a vLLM server (policy
+# or user) needs GPUs beyond them.
 compute_environment: LOCAL_MACHINE
 distributed_type: FSDP
 fsdp_config:

@@ -1,4 +1,6 @@
 # DeepSpeed ZeRO-3: parameters partitioned across ranks; 16-bit weights gathered on save for from_pretrained.
+# Needs deepspeed (the project's gpu extra). 8 processes = 8 GPUs on one node (`accelerate launch --num_processes N`
+# for another count); a vLLM server (policy or user) needs GPUs beyond them.
 compute_environment: LOCAL_MACHINE
 distributed_type: DEEPSPEED
 deepspeed_config:
