@@ -395,6 +395,7 @@ def _check_in_role(replies):
         assert "\n" not in reply, reply  # one turn, no transcript continued past it
 
 
+@pytest.mark.slow  # about 60 s; the default run has the HF user on a tiny checkpoint (tests/test_envs_tau2.py)
 def test_hf_user_on_retail_stays_in_role_and_stops_within_budget(smollm2_checkpoint):
     """SmolLM2 as tau2's user, run locally: against the oracle agent on three retail tasks (which it still solves),
     and against an agent that never finishes, whose episode the user must end with ###STOP### within its budget."""
@@ -445,7 +446,7 @@ def _grpo_argv(path, out):
             "--eval_on_start", "false", "--disable_tqdm", "true"]
 
 
-@pytest.mark.slow  # 26-44 s each; the default run keeps eval_retail's SmolLM2 test (the same load and rollouts)
+@pytest.mark.slow  # 26-44 s each; the default run has test_swap_in.py's 2-layer SmolLM2 through both recipes
 @pytest.mark.parametrize("lora", [False, True], ids=["full", "lora"])
 def test_grpo_recipe_trains_smollm2(smollm2_checkpoint, tmp_path, lora):
     """One GRPO step of grpo_retail.py from SmolLM2 (full fine-tuning, or LoRA on q/v), saved and reloadable."""
@@ -466,6 +467,7 @@ def test_grpo_recipe_trains_smollm2(smollm2_checkpoint, tmp_path, lora):
         assert reloaded.config.model_type == "llama" and sum(p.numel() for p in reloaded.parameters()) == 134_515_008
 
 
+@pytest.mark.slow  # about 40 s; the default run has test_swap_in.py's 2-layer SmolLM2 through both recipes
 def test_eval_recipe_with_smollm2(smollm2_checkpoint, tmp_path):
     """eval_retail.py with SmolLM2 as the policy: pass^k bookkeeping over 2 tasks x 2 sampled trials."""
     import eval_retail
