@@ -3,10 +3,11 @@
 Registered on import as ``attn_implementation="sink_flex"`` (attention function and mask function). Semantics are
 eager attention with a zero-value sink logit ``s_h`` per head: ``O = sigmoid(lse - s_h) * O_std`` with ``lse`` the
 fp32 log-sum-exp of the visible scores, mask = causal AND (sliding window OR key < p) AND padding (p is
-``config.visible_prefix_length``, 0 for models without it). Models without sinks (``s_aux=None``) get plain attention;
-when their mask is plain causal over each row's contiguous real tokens (Llama, Qwen3 training and prefill), that is
-PyTorch's fused SDPA (:func:`_sdpa_causal`: the kernel the ``sdpa`` backend runs, memory linear in S), when the
-kernel choice is ``auto``.
+``config.visible_prefix_length``, 0 for models without it). Models without sinks (``s_aux=None``) get plain attention.
+When the mask is plain causal over each row's contiguous real tokens (training and prefill without a sliding window
+shorter than the row) and the kernel choice is ``auto``, PyTorch's fused SDPA runs (:func:`_sdpa_causal`: the kernel
+the ``sdpa`` backend runs, memory linear in S): for models without sinks on any device, and with sinks on CPU in fp32
+(its flash kernel's lse gives the sink rescale, :class:`_FlashSinksCPU`).
 
 Kernels (see :func:`_select_kernel`): ``flex`` = compiled FlexAttention (:mod:`.flex_cuda`: one compiled region
 with dynamic lengths, the mask as data, cached block tables, the sink as an extra key so the output is rounded
@@ -143,22 +144,62 @@ def _plain_causal_rows(mask, query, key) -> list[tuple[int, int]] | None:
     return mask.cache["causal_rows"]
 
 
-def _sdpa_causal(query, key, value, rows, scale) -> torch.Tensor:
-    """No sinks, plain causal: PyTorch's fused SDPA (flash on CPU and CUDA; memory linear in S), per row's real span.
+class _FlashSinksCPU(torch.autograd.Function):
+    """Causal attention with a zero-value sink on PyTorch's CPU flash kernel: ``O = sigmoid(lse - s) * O_flash``.
+
+    The kernel returns the log-sum-exp it computed, so the sink costs one elementwise rescale. Backward: with
+    ``w = sigmoid(lse - s)`` and ``F = w * O``, the flash backward run on ``grad_out = w * g`` and ``out = F`` gives the
+    exact dq/dk/dv (its ``rowsum(grad_out * out)`` term then carries the sink's share of d lse as well), and
+    ``ds = -sum(rowsum(g * F) * (1 - w))``. A private ATen op (PyTorch keeps it for its own SDPA dispatch): SDPA's
+    public function returns no lse, and without it the sink would need a second pass over the keys.
+    """
+
+    @staticmethod
+    def forward(ctx, query, key, value, sinks, scale):
+        out, lse = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu(query, key, value, 0.0, True, scale=scale)
+        w = torch.sigmoid(lse - sinks[:, None])
+        final = out * w.unsqueeze(-1)
+        ctx.save_for_backward(query, key, value, final, lse, w)
+        ctx.scale = scale
+        return final
+
+    @staticmethod
+    def backward(ctx, grad):
+        query, key, value, final, lse, w = ctx.saved_tensors
+        dq, dk, dv = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward(
+            grad * w.unsqueeze(-1), query, key, value, final, lse, 0.0, True, scale=ctx.scale)
+        dsinks = -((grad * final).sum(-1) * (1 - w)).sum((0, 2))
+        return dq, dk, dv, dsinks, None
+
+
+def _fused_sinks(query, key, value, sinks) -> bool:
+    """Sinks run on the CPU flash kernel in fp32 outside autocast (bf16 would round the output twice: once in the
+    kernel, once after the rescale); elsewhere they take the blockwise or flex kernel."""
+    return (query.device.type == "cpu" and not torch.is_autocast_enabled("cpu")
+            and all(t.dtype == torch.float32 for t in (query, key, value, sinks)))
+
+
+def _sdpa_causal(query, key, value, rows, scale, sinks=None) -> torch.Tensor:
+    """Plain causal: PyTorch's fused SDPA (flash on CPU and CUDA; memory linear in S), per row's real span; with
+    sinks, the CPU flash kernel and its lse (:class:`_FlashSinksCPU`).
 
     Exact, and the same kernel transformers' ``sdpa`` backend runs for unpadded batches; padded batches run one
     call per row over its real tokens instead of materializing a [B, 1, S, S] mask.
     """
-    sdpa = torch.nn.functional.scaled_dot_product_attention
     gqa = query.shape[1] != key.shape[1]
+
+    def attend(q, k, v):
+        if sinks is not None:
+            return _FlashSinksCPU.apply(q, k, v, sinks, scale)
+        return torch.nn.functional.scaled_dot_product_attention(q, k, v, is_causal=True, scale=scale, enable_gqa=gqa)
+
     if all(r == (0, key.shape[2]) for r in rows):
-        return sdpa(query, key, value, is_causal=True, scale=scale, enable_gqa=gqa)
+        return attend(query, key, value)
     out = query.new_zeros(*query.shape[:3], value.shape[-1])
     for b, (start, end) in enumerate(rows):
         if end > start:
             span = slice(start, end)
-            out[b, :, span] = sdpa(query[b : b + 1, :, span], key[b : b + 1, :, span], value[b : b + 1, :, span],
-                                   is_causal=True, scale=scale, enable_gqa=gqa)[0]
+            out[b, :, span] = attend(query[b : b + 1, :, span], key[b : b + 1, :, span], value[b : b + 1, :, span])[0]
     return out
 
 
@@ -195,9 +236,10 @@ def sink_flex_attention_forward(
     choice = _kernel_choice(module)
     kernel = _select_kernel(choice, query, needs_grad)
 
-    fused = s_aux is None and choice == "auto"  # a forced kernel runs as forced
+    # a forced kernel runs as forced
+    fused = choice == "auto" and (s_aux is None or _fused_sinks(query, key, value, s_aux))
     if fused and (rows := _plain_causal_rows(mask, query, key)) is not None:
-        return _sdpa_causal(query, key, value, rows, scale).transpose(1, 2).contiguous(), None
+        return _sdpa_causal(query, key, value, rows, scale, s_aux).transpose(1, 2).contiguous(), None
     if kernel == "flex" and not isinstance(mask, torch.Tensor):
         out = _flex(query, key, value, mask, scale, s_aux)
     else:

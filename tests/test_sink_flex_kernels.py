@@ -246,3 +246,78 @@ def test_bad_input_errors():
         sink_flex_attention_forward(module, q, k, v, None, s_aux=sinks[:2])
     with pytest.raises(ValueError, match="incompatible shapes"):
         sink_flex_attention_forward(module, q[:, :3], k, v, None)
+
+
+# Plain causal masks (one row's real tokens contiguous, no window shorter than the row): (batch, heads, kv_heads,
+# length, left padding of row 1).
+PLAIN_CAUSAL = [(1, 4, 4, 300, 0), (2, 4, 2, 300, 0), (2, 8, 2, 129, 70), (2, 4, 1, 257, 3)]
+
+
+@pytest.mark.parametrize("case", PLAIN_CAUSAL, ids=["mha", "gqa", "gqa-left-pad", "mqa-left-pad"])
+def test_sinks_on_the_cpu_flash_kernel_match_the_reference_with_every_gradient(case, monkeypatch):
+    """Plain causal with sinks, fp32, CPU: the flash kernel plus the lse rescale (not blockwise), equal to the fp64
+    reference on every real query, and so are the q, k, v and sink gradients."""
+    from modeling_sinkmoe import sink_flex
+
+    b, h, hkv, s, left = case
+    q, k, v, sinks = _inputs(b, h, hkv, s, s, seed=5)
+    mask, visible = _mask_for(b, s, s, None, 0, _padding(b, s, left))
+    flash = []
+    monkeypatch.setattr(sink_flex, "blockwise_attention", None)  # must not run
+    real = sink_flex._FlashSinksCPU.apply
+    monkeypatch.setattr(sink_flex._FlashSinksCPU, "apply", lambda *a: flash.append(a[0].shape) or real(*a))
+    scale = 0.7 * D**-0.5  # not the default: a kernel that ignored it would show
+    out, _ = sink_flex_attention_forward(_Module(h, hkv), q, k, v, mask, scaling=scale, s_aux=sinks)
+    assert len(flash) == (1 if not left else b)  # one call, or one per row over its real tokens
+    rows = _valid_rows(visible).transpose(1, 2)
+    ref = reference_attention(q, k, v, visible, sinks, scale=scale).transpose(1, 2)
+    if left:  # queries on padding are not attended from; their output is not used
+        rows = rows & _padding(b, s, left)[:, :, None, None]
+    torch.testing.assert_close(out.double() * rows, ref * rows, atol=1e-5, rtol=0)
+    grad = torch.randn(ref.shape, generator=torch.Generator().manual_seed(2), dtype=ref.dtype)
+    want = torch.autograd.grad((ref * grad * rows).sum(), (q, k, v, sinks))
+    got = torch.autograd.grad((out * grad * rows).sum(), (q, k, v, sinks))
+    for name, g_got, g_want in zip("qkvs", got, want, strict=True):
+        assert g_want.abs().max() > 1e-3, name  # a gradient that could be wrong
+        assert (g_got.double() - g_want).abs().max() <= 1e-5, (name, (g_got.double() - g_want).abs().max().item())
+
+
+# name: (SinkFlexMask arguments beyond batch 2 / length 300: window, prefix, left padding, queries), sinks, dtype,
+# the kernel that runs on CPU with kernel choice "auto".
+KERNEL_CHOICE = {
+    "causal, sinks": ((None, 0, 0, 300), True, torch.float32, "flash+sinks"),
+    "causal, no sinks": ((None, 0, 0, 300), False, torch.float32, "sdpa"),
+    "left padding, sinks": ((None, 0, 9, 300), True, torch.float32, "flash+sinks"),
+    "window covering the row, sinks": ((300, 0, 0, 300), True, torch.float32, "flash+sinks"),
+    "sliding window, sinks": ((37, 0, 0, 300), True, torch.float32, "blockwise"),
+    "sliding window, no sinks": ((37, 0, 0, 300), False, torch.float32, "blockwise"),
+    "sliding window + visible prefix, sinks": ((37, 4, 0, 300), True, torch.float32, "blockwise"),
+    "decode (3 queries), sinks": ((None, 0, 0, 3), True, torch.float32, "blockwise"),
+    "causal, sinks, bf16": ((None, 0, 0, 300), True, torch.bfloat16, "blockwise"),
+}
+
+
+@pytest.mark.parametrize("kind", KERNEL_CHOICE)
+def test_which_kernel_each_mask_kind_takes_on_cpu(kind, monkeypatch):
+    from modeling_sinkmoe import sink_flex
+
+    (window, prefix, left, queries), with_sinks, dtype, expected = KERNEL_CHOICE[kind]
+    ran = []
+
+    def spy(name, fn):
+        return lambda *a, **kw: ran.append(name) or fn(*a, **kw)
+
+    monkeypatch.setattr(sink_flex, "blockwise_attention", spy("blockwise", sink_flex.blockwise_attention))
+    monkeypatch.setattr(sink_flex._FlashSinksCPU, "apply", spy("flash+sinks", sink_flex._FlashSinksCPU.apply))
+    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention",
+                        spy("sdpa", torch.nn.functional.scaled_dot_product_attention))
+    q, k, v, sinks = _inputs(2, 4, 2, queries, 300, dtype=dtype)
+    mask, _ = _mask_for(2, queries, 300, window, prefix, _padding(2, 300, left))
+    with torch.no_grad() if queries <= 16 else torch.enable_grad():
+        sink_flex_attention_forward(_Module(4, 2), q, k, v, mask, s_aux=sinks.to(dtype) if with_sinks else None)
+    assert set(ran) == {expected}, ran
+    monkeypatch.setenv("SINK_FLEX_KERNEL", "blockwise")  # a forced kernel runs as forced
+    ran.clear()
+    with torch.no_grad():
+        sink_flex_attention_forward(_Module(4, 2), q, k, v, mask, s_aux=sinks.to(dtype) if with_sinks else None)
+    assert ran == ["blockwise"]
