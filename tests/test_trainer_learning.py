@@ -1,13 +1,18 @@
 """Learning test: the tiny random-init SinkMoe, trained by MultiTurnGRPOTrainer on envs' ToyToolEnv, goes from a mean
-episode reward below 0.3 to above 0.8 on CPU with a fixed seed.
+episode reward below 0.3 to above 0.8 on CPU with a fixed seed, and stays there.
 
 The env is ToyToolEnv as shipped (keyword reward with near-miss credit, a retry turn at half reward); the wrapper
 only leaves the tool schema out of the prompt, which makes it 5x shorter (about 55 instead of 320 tokens) and the
-test 5x faster. It runs with eager and with sink_flex attention (the blockwise kernel on CPU). Measured (eager) (seed 0, fp32, one thread): reward 0.07 at step 1, 0.26 at step 20, 0.57 at step 24, 0.81 at
-step 34 (with dips), 1.00 at step 45, 0.90-1.00 over the last 15 steps; 16 s of training on 2 shared cores.
-With sink_flex the curve is the same for 26 steps, then drifts (float rounding differs from eager): 0.81 at step 31,
-0.94-1.00 around step 35-45, a collapse to 0.1 at step 48 (lr 2e-2 is aggressive) and 1.00 again at step 60; hence
-the criteria: the best 5-step mean above 0.8, and the last 5-step mean above twice the first.
+test 5x faster. It runs with eager and with sink_flex attention (on CPU its fused causal path: the prompts are
+shorter than the sliding window).
+
+lr 1e-2, chosen so that a kernel change is judged by its numerics rather than by chaos in one run (at the earlier
+lr 2e-2 sink_flex's curve collapsed to 0.1 at step 48 and recovered). Measured with lr 1e-2, seeds 0, 1 and 2, both
+backends (fp32, one thread): the 5-step mean first exceeds 0.8 at step 50, 28 and 26, never falls below 0.85 after,
+and the last 5 steps average 1.00 in all six runs; eager and sink_flex curves agree within 0.03 at every step. The test
+runs seed 1, whose 5-step mean passes 0.8 at step 28: the criteria (the last 5-step mean above 0.8, the first reward
+below 0.3) hold with a margin of 32 steps, so a kernel that learns somewhat slower still passes and one that does
+not learn fails.
 """
 
 import time
@@ -37,8 +42,8 @@ def test_toy_reward_rises_from_below_03_to_above_08(attn, tiny_checkpoint, tmp_p
     model = AutoModelForCausalLM.from_pretrained(path, attn_implementation=attn)
     args = MultiTurnGRPOConfig(
         output_dir=str(tmp_path), per_device_train_batch_size=16, num_generations=8, max_steps=MAX_STEPS,
-        learning_rate=2e-2, lr_scheduler_type="constant", max_new_tokens_per_turn=4, max_episode_tokens=512,
-        turn_truncation="continue", seed=0, report_to=[], use_cpu=True, logging_steps=1, save_strategy="no",
+        learning_rate=1e-2, lr_scheduler_type="constant", max_new_tokens_per_turn=4, max_episode_tokens=512,
+        turn_truncation="continue", seed=1, report_to=[], use_cpu=True, logging_steps=1, save_strategy="no",
         activation_checkpointing=False, disable_tqdm=True, log_episodes_steps=0,
     )
     trainer = MultiTurnGRPOTrainer(model, args, env_factory=lambda: NoTools(envs.ToyToolEnv()),
@@ -54,6 +59,5 @@ def test_toy_reward_rises_from_below_03_to_above_08(attn, tiny_checkpoint, tmp_p
     assert len(curve) == MAX_STEPS
     windows = [sum(curve[i : i + 5]) / 5 for i in range(len(curve) - 4)]
     assert curve[0] < 0.3
-    assert max(windows) > 0.8, curve  # learned the task
-    assert windows[-1] > 2 * sum(curve[:5]) / 5, curve  # and still well above the start at the end
-    assert seconds < 240  # generous for shared cores; about 16 s measured
+    assert windows[-1] > 0.8, curve  # learned the task, and kept it to the end
+    assert seconds < 240  # generous for shared cores; 18-46 s measured
