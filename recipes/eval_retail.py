@@ -15,7 +15,7 @@ import io
 import json
 import os
 import tempfile
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -93,34 +93,59 @@ def evaluate(a: EvalArguments) -> dict:
         logged = trainer.evaluate()
         dtype = str(model.dtype).removeprefix("torch.")
         episodes = [json.loads(line) for line in (Path(workdir) / "episodes.jsonl").read_text().splitlines()]
-    res = results(a, path, attn, episodes, logged)
+    try:
+        res = results(a, path, attn, episodes, logged)
+    except ru.RecipeError as e:  # keep what ran: the episodes say what failed
+        ru.write_jsonl_atomic(Path(a.output_dir) / "episodes.jsonl", episodes)
+        raise ru.RecipeError(f"{e} (episodes in {Path(a.output_dir) / 'episodes.jsonl'})") from e
     res["dtype"], res["episodes"] = dtype, episodes  # the dtype the weights ran in
     return res
 
 
 def results(a: EvalArguments, path: str, attn: str, episodes: list[dict], logged: dict) -> dict:
-    from tau2.metrics.agent_metrics import is_successful, pass_hat_k
+    """pass^k per task and overall. Episodes ended by an infrastructure fault (the env failed or timed out, a reply
+    could not be rendered: `trainer.episode.FAILURES`) measure nothing about the agent: they are counted beside the
+    scores, never averaged in as zeros; when no episode ran to an end there is no score, and that is an error."""
+    from trainer.episode import FAILURES
 
     per_task: dict[str, list[float]] = defaultdict(list)
-    for e in episodes:
-        if e["mode"] == "eval":
-            per_task[str(e["row"]["task_id"])].append(float(e["reward"]))
+    faults: dict[str, list[str]] = defaultdict(list)
+    for e in (e for e in episodes if e["mode"] == "eval"):
+        task_id = str(e["row"]["task_id"])
+        if e.get("termination_reason") in FAILURES:
+            faults[task_id].append(f"{e['termination_reason']}: {e.get('error')}")
+        else:
+            per_task[task_id].append(float(e["reward"]))
+    if not per_task:
+        first = next(iter(faults.values()), ["no evaluation episode"])[0]
+        raise ru.RecipeError(f"no episode ran to an end: {sum(map(len, faults.values()))} ended by an infrastructure "
+                             f"fault (first: {first}); there is no score to report")
     k = a.num_trials
-    rows = []
-    for task_id, rewards in per_task.items():
-        successes = sum(is_successful(r) for r in rewards)
-        rows.append({"task_id": task_id, "trials": len(rewards), "successes": successes,
-                     "reward_mean": sum(rewards) / len(rewards),
-                     **{f"pass^{j}": pass_hat_k(len(rewards), successes, j) for j in range(1, k + 1)}})
-    n = len(rows)
+    rows = [_task_row(t, per_task.get(t, []), len(faults.get(t, [])), k) for t in {**per_task, **faults}]
+
+    def mean(key):
+        values = [r[key] for r in rows if r[key] is not None]
+        return sum(values) / len(values) if values else None
+
     return {
         "model": path, "attn_implementation": attn, "dtype": a.dtype, "action_format": a.action_format,
-        "domain": a.domain, "split": a.split, "tasks": n, "trials": k,
-        "reward_mean@1": sum(r["reward_mean"] for r in rows) / n,
-        **{f"pass^{j}": sum(r[f"pass^{j}"] for r in rows) / n for j in range(1, k + 1)},
+        "domain": a.domain, "split": a.split, "tasks": len(per_task), "trials": k,
+        "reward_mean@1": mean("reward_mean"), **{f"pass^{j}": mean(f"pass^{j}") for j in range(1, k + 1)},
+        "faulted_episodes": sum(map(len, faults.values())),
+        "faults": dict(Counter(f.split(":")[0] for fs in faults.values() for f in fs)),
         "trainer_logged_val_reward_mean@1": logged.get("eval_traces/val_reward_mean@1"),
         "per_task": rows,
     }
+
+
+def _task_row(task_id: str, rewards: list[float], faulted: int, k: int) -> dict:
+    """One task's trials that ran to an end; pass^j needs at least j of them (None otherwise)."""
+    from tau2.metrics.agent_metrics import is_successful, pass_hat_k
+
+    n, successes = len(rewards), sum(is_successful(r) for r in rewards)
+    return {"task_id": task_id, "trials": n, "faulted": faulted, "successes": successes,
+            "reward_mean": sum(rewards) / n if n else None,
+            **{f"pass^{j}": pass_hat_k(n, successes, j) if j <= n else None for j in range(1, k + 1)}}
 
 
 def write_outputs(res: dict, output_dir: str) -> None:
@@ -136,12 +161,20 @@ def write_outputs(res: dict, output_dir: str) -> None:
 
 def print_table(res: dict) -> None:
     k = res["trials"]
-    head = ["task_id", "trials", "successes", "reward_mean", *[f"pass^{j}" for j in range(1, k + 1)]]
+    head = ["task_id", "trials", "faulted", "successes", "reward_mean", *[f"pass^{j}" for j in range(1, k + 1)]]
+
+    def cell(value):
+        return "-" if value is None else f"{value:.3f}" if isinstance(value, float) else str(value)
+
     print("\n| " + " | ".join(head) + " |\n|" + "---|" * len(head))
     for row in res["per_task"]:
-        print("| " + " | ".join(f"{row[h]:.3f}" if isinstance(row[h], float) else str(row[h]) for h in head) + " |")
-    scores = ", ".join(f"pass^{j} = {res[f'pass^{j}']:.3f}" for j in range(1, k + 1))
+        print("| " + " | ".join(cell(row[h]) for h in head) + " |")
+    scores = ", ".join(f"pass^{j} = {cell(res[f'pass^{j}'])}" for j in range(1, k + 1))
     print(f"\n{res['domain']}/{res['split']}, {res['tasks']} tasks x {k} trials: {scores}")
+    if res["faulted_episodes"]:
+        reasons = ", ".join(f"{r}: {n}" for r, n in res["faults"].items())
+        print(f"{res['faulted_episodes']} episodes ended by an infrastructure fault ({reasons}) are counted here and "
+              "left out of the scores above")
 
 
 def main(argv: list[str] | None = None) -> dict:

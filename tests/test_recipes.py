@@ -259,7 +259,30 @@ def test_pass_hat_k_matches_a_hand_computation():
     # a: 2 of 3 succeed -> pass^1 2/3, pass^2 C(2,2)/C(3,2) = 1/3, pass^3 0; b: 1 of 3 -> 1/3, 0, 0.
     assert res["pass^1"] == pytest.approx((2 / 3 + 1 / 3) / 2)
     assert res["pass^2"] == pytest.approx((1 / 3 + 0) / 2)
-    assert res["pass^3"] == 0.0 and res["tasks"] == 2
+    assert res["pass^3"] == 0.0 and res["tasks"] == 2 and res["faulted_episodes"] == 0
+
+
+def test_infrastructure_faults_are_counted_not_scored(capsys):
+    """An episode the env could not run (timeout, env error) says nothing about the agent: it is counted beside
+    pass^k, not averaged in as a zero; when no episode ran to an end there is no score to print."""
+    def episode(task, reward, reason="complete", error=None):
+        return {"mode": "eval", "row": {"task_id": task}, "reward": reward, "termination_reason": reason,
+                "error": error}
+
+    timeout = {"reason": "env_timeout", "error": "reset: None"}
+    episodes = [episode("a", 1.0), episode("a", 0.0, **timeout), episode("b", 0.0), episode("b", 1.0),
+                episode("c", 0.0, **timeout), episode("c", 0.0, "env_error", "UserSimulatorError: 500")]
+    res = eval_retail.results(eval_retail.EvalArguments(num_trials=2), "m", "sink_flex", episodes, {})
+    assert res["tasks"] == 2 and res["faulted_episodes"] == 3 and res["faults"] == {"env_timeout": 2, "env_error": 1}
+    assert res["pass^1"] == pytest.approx((1.0 + 0.5) / 2)  # a: 1 of its 1 finished trial; b: 1 of 2; c: none
+    assert res["pass^2"] == pytest.approx(0.0)  # only b has two finished trials
+    rows = {r["task_id"]: r for r in res["per_task"]}
+    assert (rows["a"]["trials"], rows["a"]["faulted"], rows["a"]["pass^2"]) == (1, 1, None)
+    assert (rows["c"]["trials"], rows["c"]["reward_mean"]) == (0, None)
+    eval_retail.print_table(res)
+    assert "3 episodes ended by an infrastructure fault (env_timeout: 2, env_error: 1)" in capsys.readouterr().out
+    with pytest.raises(ru.RecipeError, match=r"no episode ran to an end: 2 ended .* \(first: env_timeout: reset"):
+        eval_retail.results(eval_retail.EvalArguments(num_trials=1), "m", "sink_flex", episodes[4:5] * 2, {})
 
 
 def test_eval_recipe_end_to_end(tiny_checkpoint, tmp_path):
