@@ -32,6 +32,7 @@ def test_sdpa_on_a_sink_model_is_reported_unsupported():
     assert mb.unsupported("qwen3-small", "sdpa") is None
 
 
+@pytest.mark.slow  # 33 s; the default run has the GRPO mode's subprocess points below
 def test_points_run_in_subprocesses_and_a_crash_is_reported(tmp_path):
     # flex_attention has no backward on CPU: that point fails with its reason, the others still measure.
     points = mb.main(["--presets", "qwen3-small", "--backends", "eager", "flex_attention", "sink_flex",

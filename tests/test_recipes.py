@@ -294,7 +294,7 @@ def test_eval_recipe_end_to_end(tiny_checkpoint, tmp_path):
     assert res["tasks"] == 2 and all(row["trials"] == 2 for row in res["per_task"])
     assert res["reward_mean@1"] == pytest.approx(res["trainer_logged_val_reward_mean@1"])
     assert json.loads((out / "results.json").read_text())["pass^2"] == res["pass^2"]
-    assert (out / "tasks.csv").read_text().splitlines()[0].startswith("task_id,trials,successes")
+    assert (out / "tasks.csv").read_text().splitlines()[0].startswith("task_id,trials,faulted,successes")
 
 
 def test_domain_switches_a_sinkflex_env_id_to_that_domains():

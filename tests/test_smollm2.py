@@ -307,6 +307,8 @@ def test_logits_match_eager_with_left_padding(smollm2_checkpoint, monkeypatch):
             torch.testing.assert_close(padded[1, 150:], alone, atol=LOGITS_ATOL, rtol=0)
 
 
+@pytest.mark.slow  # 16 s; the default run compares greedy generation across backends on tiny models
+# (tests/test_sink_flex_models.py::test_greedy_generate_matches_eager)
 def test_greedy_generate_is_identical_across_backends(smollm2_checkpoint, monkeypatch):
     """A left-padded batch of two chat prompts (different lengths), 24 greedy tokens with the KV cache."""
     tok = AutoTokenizer.from_pretrained(smollm2_checkpoint)

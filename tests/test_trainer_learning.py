@@ -10,9 +10,9 @@ lr 1e-2, chosen so that a kernel change is judged by its numerics rather than by
 lr 2e-2 sink_flex's curve collapsed to 0.1 at step 48 and recovered). Measured with lr 1e-2, seeds 0, 1 and 2, both
 backends (fp32, one thread): the 5-step mean first exceeds 0.8 at step 50, 28 and 26, never falls below 0.85 after,
 and the last 5 steps average 1.00 in all six runs; eager and sink_flex curves agree within 0.03 at every step. The test
-runs seed 1, whose 5-step mean passes 0.8 at step 28: the criteria (the last 5-step mean above 0.8, the first reward
-below 0.3) hold with a margin of 32 steps, so a kernel that learns somewhat slower still passes and one that does
-not learn fails.
+runs seed 1, whose 5-step mean passes 0.8 at step 28, for 45 steps: the criteria (the last 5-step mean above 0.8,
+the first reward below 0.3) hold with a margin of 17 steps, so a kernel that learns somewhat slower still passes and
+one that does not learn fails.
 """
 
 import time
@@ -25,7 +25,7 @@ from transformers import AutoModelForCausalLM, AutoTokenizer
 import envs
 from trainer import MultiTurnGRPOConfig, MultiTurnGRPOTrainer
 
-MAX_STEPS = 60
+MAX_STEPS = 45
 
 
 class NoTools(gym.Wrapper):
