@@ -134,7 +134,7 @@ def build_tiny_checkpoint(out_dir: str | Path, arch: str = "sinkmoe", seed: int 
         raise ValueError(f"unknown size {size!r} for {arch}; SinkMoe sizes: {', '.join(SIZES)} (other archs: tiny)")
     out_dir = Path(out_dir)
     tokenizer = build_tokenizer()
-    ends = use_template(tokenizer, template) if template != "qwen2_5" else [tokenizer.eos_token_id]
+    ends = use_template(tokenizer, template)
     config = tiny_config(arch, tokenizer, **{**SIZES[size], **config_overrides})
     torch.manual_seed(seed)
     model = AutoModelForCausalLM.from_config(config, dtype=torch.float32)

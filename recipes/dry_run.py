@@ -223,7 +223,7 @@ def build_env(plan: Plan, env_id: str, kwargs: dict) -> None:
 
 def openai_user(plan: Plan, kwargs: dict) -> None:
     """The endpoint an `openai` user calls, as litellm resolves it at run time, and how to start a server for it."""
-    from envs.users import litellm_route, resolve_endpoint
+    from envs.users import OPENAI_COMPATIBLE, litellm_route, resolve_endpoint
 
     model, provider, api_base = kwargs.get("model"), kwargs.get("provider", "openai"), kwargs.get("api_base")
     plan.add(f"  kind: openai (tau2's LLM user); model {model!r}, provider {provider!r}, litellm route "
@@ -239,7 +239,7 @@ def openai_user(plan: Plan, kwargs: dict) -> None:
     if api_base is not None and endpoint.served_model != model:
         plan.problems.append(f"litellm would ask {api_base} for {endpoint.served_model!r}, not {model!r} "
                              f"(provider: null makes model a litellm route; leave provider out to send it verbatim)")
-    if api_base is None or endpoint.provider not in ("openai", "hosted_vllm"):
+    if api_base is None or endpoint.provider not in OPENAI_COMPATIBLE:
         key = "OPENAI_API_KEY" if endpoint.provider == "openai" else "the provider's key"
         plan.add(f"  a hosted API: key from {key}" + (f" (set: {'yes' if os.environ.get(key) else 'no'})"
                                                     if key == "OPENAI_API_KEY" else ""))

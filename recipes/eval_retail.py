@@ -85,20 +85,18 @@ def evaluate(a: EvalArguments) -> dict:
         args.env_id = ru.env_id_for(a.domain, args.env_id)
         env_factory = partial(gymnasium.make, args.env_id, **ru.resolve_env_kwargs(args.env_kwargs))
         ru.probe_environment(env_factory, tasks[0])
-        model_path = str(ru.resolve_model_path(a.model_name_or_path) or ru.default_tiny_checkpoint())
-        ru.check_action_format(model_path, a.action_format)
-        model, tokenizer, path = ru.load_model(model_path, attn, dtype)
+        model, tokenizer, path = ru.load_model(a.model_name_or_path, attn, dtype, a.action_format)
         trainer = MultiTurnGRPOTrainer(model, args=args, env_factory=env_factory, train_dataset=tasks,
                                        eval_dataset=tasks, processing_class=tokenizer)
         logged = trainer.evaluate()
-        dtype = str(model.dtype).removeprefix("torch.")
         episodes = [json.loads(line) for line in (Path(workdir) / "episodes.jsonl").read_text().splitlines()]
     try:
         res = results(a, path, attn, episodes, logged)
     except ru.RecipeError as e:  # keep what ran: the episodes say what failed
         ru.write_jsonl_atomic(Path(a.output_dir) / "episodes.jsonl", episodes)
         raise ru.RecipeError(f"{e} (episodes in {Path(a.output_dir) / 'episodes.jsonl'})") from e
-    res["dtype"], res["episodes"] = dtype, episodes  # the dtype the weights ran in
+    res["dtype"] = str(model.dtype).removeprefix("torch.")  # what the weights ran in (`auto`: the checkpoint's)
+    res["episodes"] = episodes
     return res
 
 
@@ -109,17 +107,18 @@ def results(a: EvalArguments, path: str, attn: str, episodes: list[dict], logged
     from trainer.episode import FAILURES
 
     per_task: dict[str, list[float]] = defaultdict(list)
-    faults: dict[str, list[str]] = defaultdict(list)
+    faults: dict[str, list[str]] = defaultdict(list)  # task -> termination reasons of its faulted episodes
+    first_fault = None
     for e in (e for e in episodes if e["mode"] == "eval"):
         task_id = str(e["row"]["task_id"])
         if e.get("termination_reason") in FAILURES:
-            faults[task_id].append(f"{e['termination_reason']}: {e.get('error')}")
+            faults[task_id].append(e["termination_reason"])
+            first_fault = first_fault or f"{e['termination_reason']}: {e.get('error')}"
         else:
             per_task[task_id].append(float(e["reward"]))
     if not per_task:
-        first = next(iter(faults.values()), ["no evaluation episode"])[0]
         raise ru.RecipeError(f"no episode ran to an end: {sum(map(len, faults.values()))} ended by an infrastructure "
-                             f"fault (first: {first}); there is no score to report")
+                             f"fault (first: {first_fault or 'no evaluation episode'}); there is no score to report")
     k = a.num_trials
     rows = [_task_row(t, per_task.get(t, []), len(faults.get(t, [])), k) for t in {**per_task, **faults}]
 
@@ -128,11 +127,11 @@ def results(a: EvalArguments, path: str, attn: str, episodes: list[dict], logged
         return sum(values) / len(values) if values else None
 
     return {
-        "model": path, "attn_implementation": attn, "dtype": a.dtype, "action_format": a.action_format,
+        "model": path, "attn_implementation": attn, "action_format": a.action_format,
         "domain": a.domain, "split": a.split, "tasks": len(per_task), "trials": k,
         "reward_mean@1": mean("reward_mean"), **{f"pass^{j}": mean(f"pass^{j}") for j in range(1, k + 1)},
         "faulted_episodes": sum(map(len, faults.values())),
-        "faults": dict(Counter(f.split(":")[0] for fs in faults.values() for f in fs)),
+        "faults": dict(Counter(reason for reasons in faults.values() for reason in reasons)),
         "trainer_logged_val_reward_mean@1": logged.get("eval_traces/val_reward_mean@1"),
         "per_task": rows,
     }

@@ -161,8 +161,7 @@ def main(argv: list[str] | None = None, callbacks: tuple = ()) -> dict:
     env_factory = partial(gymnasium.make, args.env_id, **ru.resolve_env_kwargs(args.env_kwargs))
     ru.probe_environment(env_factory, train[0])
     model_path = model_args.model_name_or_path or warm_start(script)
-    ru.check_action_format(model_path, args.action_format)
-    model, tokenizer, model_path = ru.load_model(model_path, attn, model_args.dtype)
+    model, tokenizer, model_path = ru.load_model(model_path, attn, model_args.dtype, args.action_format)
 
     callback = make_callback(args.output_dir)
     trainer = MultiTurnGRPOTrainer(model, args=args, env_factory=env_factory, train_dataset=train,

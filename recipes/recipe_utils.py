@@ -175,7 +175,7 @@ def check_dtype(dtype: str | None) -> str:
 
 
 def check_action_format(name_or_path: str, action_format: str) -> None:
-    """Before any weights load: with tool actions, the checkpoint's chat template must carry tool calls."""
+    """With tool actions, the checkpoint's chat template must carry tool calls (read from its tokenizer alone)."""
     from trainer.rendering import ToolFormatError, check_tool_template
 
     if action_format == "text":
@@ -186,12 +186,15 @@ def check_action_format(name_or_path: str, action_format: str) -> None:
         raise RecipeError(str(e)) from e
 
 
-def load_model(name_or_path: str | None, attn_implementation: str, dtype: str | None = None):
-    """(model, tokenizer, resolved path); any loading failure becomes a RecipeError naming the checkpoint."""
+def load_model(name_or_path: str | None, attn_implementation: str, dtype: str | None = None,
+               action_format: str = "tools"):
+    """(model, tokenizer, resolved path); any loading failure becomes a RecipeError naming the checkpoint. The chat
+    template is checked for `action_format` before the weights load (a 20B load should not end on its tokenizer)."""
     import modeling_sinkmoe  # noqa: F401  (registers sinkmoe and sink_flex)
     from modeling_sinkmoe.loading import load_model_and_tokenizer
 
     path = str(resolve_model_path(name_or_path) or default_tiny_checkpoint())
+    check_action_format(path, action_format)
     kwargs = {"dtype": dtype} if dtype not in (None, "auto") else {}
     try:
         model, tokenizer = load_model_and_tokenizer(path, attn_implementation=attn_implementation, **kwargs)
