@@ -35,7 +35,7 @@ from envs.spaces import (
 )
 from envs.tasks import domain_data, fresh_environment, get_task, grading_domain, split_ids
 from envs.tool_exec import run_tool_call
-from envs.users import GREETING, UserSimulator, UserSimulatorError, make_user
+from envs.users import GREETING, USAGE_KEYS, UserSimulator, UserSimulatorError, make_user
 
 # Our termination reasons, and the tau2 reason each is graded under (tau2 folds all user tokens into USER_STOP
 # and grades anything but an agent or user stop as 0).
@@ -48,6 +48,7 @@ TERMINATION_REASONS = {
 }
 _USER_TOKENS = ((STOP, "user_stop"), (TRANSFER, "user_transfer"), (OUT_OF_SCOPE, "user_out_of_scope"))
 COUNTERS = ("turns", "tool_calls", "invalid_actions", "tool_errors", "user_tool_calls", "user_tool_errors")
+USER_COUNTERS = tuple(f"user_{k}" for k in USAGE_KEYS)  # the simulator's ``usage``, in every info beside COUNTERS
 
 
 class Tau2Env(gym.Env):
@@ -64,7 +65,8 @@ class Tau2Env(gym.Env):
             its text (or "...") goes to the agent, and it counts as one ``user_tool_errors``.
 
     Observations, actions and ``info`` follow the "Environment protocol" of the design doc: counters
-    ``turns``, ``tool_calls``, ``invalid_actions``, ``tool_errors``, ``user_tool_calls`` and ``user_tool_errors``
+    ``turns``, ``tool_calls``, ``invalid_actions``, ``tool_errors``, ``user_tool_calls``, ``user_tool_errors`` and
+    the user simulator's ``user_calls``, ``user_prompt_tokens``, ``user_completion_tokens`` (what an LLM user costs)
     in every ``info``; on the final step ``termination_reason`` (a key of ``TERMINATION_REASONS``) and
     ``reward_info`` (tau2's ``RewardInfo``). The agent sees the user's text only, never its tool calls or
     their results, as in tau2.
@@ -89,6 +91,14 @@ class Tau2Env(gym.Env):
         self.action_space = AssistantAction()
         self.simulation: SimulationRun | None = None
         self._done = True
+
+    @property
+    def user_time_limit_s(self) -> float | None:
+        """Most seconds one ``reset``/``step`` may spend waiting on the user simulator (None: it sets no bound): its
+        own bound per call, times the calls one user turn can make (one, plus a round per user tool call)."""
+        limit = self.user.time_limit_s
+        rounds = 1 + (self.max_user_tool_calls if self._data.has_user_tools else 0)
+        return None if limit is None else limit * rounds
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
@@ -276,4 +286,6 @@ class Tau2Env(gym.Env):
 
     def _info(self) -> dict:
         # A new copy per call (callers keep infos); parsing cached JSON is ~5x faster than deepcopy here.
-        return {"task_id": self.task.id, "tools": json.loads(self._tools_json), **self._counts}
+        usage = getattr(self.user, "usage", None) or {}
+        user = {name: int(usage.get(k, 0)) for name, k in zip(USER_COUNTERS, USAGE_KEYS, strict=True)}
+        return {"task_id": self.task.id, "tools": json.loads(self._tools_json), **self._counts, **user}

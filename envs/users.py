@@ -32,18 +32,45 @@ STOP_TOKENS = (STOP, TRANSFER, OUT_OF_SCOPE)
 
 
 class UserSimulatorError(RuntimeError):
-    """The user simulator could not produce a message (e.g. its endpoint is unreachable)."""
+    """The user simulator could not produce a message (e.g. its endpoint is unreachable).
+
+    ``kind`` says what failed last: ``timeout``, ``connection``, ``server_error`` (5xx, 408, 429), ``client_error``
+    (another 4xx: not retried) or ``invalid_reply`` (an answer that is not a chat message). ``episode_reason`` is the
+    reason an episode that ends by it gets (the rollout worker reads it).
+    """
+
+    episode_reason = "user_error"
+
+    def __init__(self, message: str, kind: str = "invalid_reply"):
+        super().__init__(message)
+        self.kind = kind
+
+
+USAGE_KEYS = ("calls", "prompt_tokens", "completion_tokens")
 
 
 class UserSimulator(ABC):
-    """Plays the customer of one task at a time."""
+    """Plays the customer of one task at a time.
+
+    ``usage`` counts this episode's simulator calls and their prompt and completion tokens (from the server's
+    ``usage`` fields for an endpoint, counted locally for a local model, 0 for the scripted user).
+    ``time_limit_s`` bounds one ``reset``/``respond`` call in seconds (None: no bound of its own).
+    """
 
     tools: tuple = ()  # the domain's user tools (tau2 ``Tool``), set by the env
+    time_limit_s: float | None = None
 
     def reset(self, task: Task, rng: np.random.Generator) -> str | dict:
         """Start playing ``task``; return the user's reply to tau2's default greeting."""
         self.task, self.rng = task, rng
+        self.usage = dict.fromkeys(USAGE_KEYS, 0)
         return self.respond([{"role": "assistant", "content": GREETING}])
+
+    def _count(self, prompt_tokens: int | None, completion_tokens: int | None) -> None:
+        usage = self.__dict__.setdefault("usage", dict.fromkeys(USAGE_KEYS, 0))
+        usage["calls"] += 1
+        usage["prompt_tokens"] += int(prompt_tokens or 0)
+        usage["completion_tokens"] += int(completion_tokens or 0)
 
     @abstractmethod
     def respond(self, dialogue: list[dict]) -> str | dict:
@@ -279,6 +306,7 @@ class HFUser(UserSimulator):
             output = self.model.generate(input_ids, attention_mask=self._torch.ones_like(input_ids),
                                          max_new_tokens=self.max_new_tokens, pad_token_id=self._pad_id(), **sampling)
         new_ids = output[0, input_ids.shape[1]:].tolist()
+        self._count(input_ids.shape[1], len(new_ids))
         if self._parses_tool_calls and self.tools:
             message = self._tool_calls(new_ids, input_ids[0].tolist())
             if message is not None:
@@ -411,6 +439,37 @@ def resolve_endpoint(model: str, provider: str | None = "openai", api_base: str 
     return UserEndpoint(served, resolved, base)
 
 
+_SLOTS: dict[tuple[str, int], threading.BoundedSemaphore] = {}  # endpoint -> its in-flight cap, per process
+_SLOTS_LOCK = threading.Lock()
+
+
+def _slots(endpoint: str, n: int) -> threading.BoundedSemaphore:
+    with _SLOTS_LOCK:
+        return _SLOTS.setdefault((endpoint, n), threading.BoundedSemaphore(n))
+
+
+def failure_kind(exc: BaseException) -> str:
+    """What kind of failure a user-simulator call raised (see ``UserSimulatorError``). litellm reports a refused or
+    dropped connection as a 500 ``InternalServerError``, so the exception's whole cause chain is read."""
+    import httpx
+    import openai
+
+    if isinstance(exc, UserSimulatorError):
+        return exc.kind
+    chain, cause = [], exc
+    while cause is not None and cause not in chain:
+        chain.append(cause)
+        cause = cause.__cause__ or cause.__context__
+    if any(isinstance(c, openai.APITimeoutError | httpx.TimeoutException | TimeoutError) for c in chain):
+        return "timeout"
+    if any(isinstance(c, openai.APIConnectionError | httpx.TransportError | ConnectionError) for c in chain):
+        return "connection"
+    status = getattr(exc, "status_code", None)
+    if isinstance(status, int) and status >= 400:
+        return "server_error" if status >= 500 or status in (408, 429) else "client_error"
+    return "invalid_reply"  # e.g. no choices, a non-assistant message, tool-call arguments that are not JSON
+
+
 class OpenAIUser(UserSimulator):
     """tau2's own LLM ``UserSimulator`` against an OpenAI-compatible endpoint (a vLLM or ``transformers serve``
     server, OpenAI itself) or any provider litellm knows.
@@ -423,17 +482,28 @@ class OpenAIUser(UserSimulator):
     server takes any key), else litellm's own lookup (``OPENAI_API_KEY``, ...). ``resolve_endpoint`` tells, without a
     call, which URL and name a request goes to; ``self.endpoint`` holds it.
 
-    Each call gets ``timeout_s``; a failed call is retried ``max_retries`` times with a short backoff, then
-    ``UserSimulatorError`` names the endpoint and the last error. (litellm's own retries are turned off so
-    the bound is ours.)
+    Every episode of a batch runs in its own env thread, so their calls reach the server together (a server that
+    batches them, ``transformers serve --continuous-batching`` or vLLM, answers them in one decode). At most
+    ``max_in_flight`` calls per endpoint are open at once in this process; the others wait for a slot. Each attempt
+    (the wait for a slot included) has ``timeout_s``; a timeout, a connection error, a 5xx/408/429 or an answer that
+    is not a chat message is retried ``max_retries`` times with exponential backoff from ``backoff_s``; another 4xx
+    is not. Then ``UserSimulatorError`` names the endpoint, every attempt's failure kind and the last error. So one
+    call takes at most ``time_limit_s``. litellm's own retries are off, so the bound is ours. The default timeout
+    fits a 135M model on a 2-core CPU server answering 8 episodes at once (``recipes/user_server_benchmark.py``).
     """
 
     def __init__(self, model: str, api_base: str | None, api_key: str | None = None, provider: str | None = "openai",
-                 temperature: float = 0.0, max_retries: int = 2, timeout_s: float = 60.0, backoff_s: float = 0.5,
-                 **llm_args: Any):
-        self.api_base, self.max_retries, self.backoff_s = api_base, max_retries, backoff_s
+                 temperature: float = 0.0, max_retries: int = 2, timeout_s: float = 300.0, backoff_s: float = 0.5,
+                 max_in_flight: int = 16, **llm_args: Any):
+        if timeout_s <= 0 or max_retries < 0 or backoff_s < 0 or max_in_flight < 1:
+            raise ValueError(f"OpenAIUser needs timeout_s > 0, max_retries >= 0, backoff_s >= 0 and max_in_flight >= 1"
+                             f" (got {timeout_s}, {max_retries}, {backoff_s}, {max_in_flight})")
+        self.api_base, self.max_retries, self.backoff_s, self.timeout_s = api_base, max_retries, backoff_s, timeout_s
         self.endpoint = resolve_endpoint(model, provider, api_base)  # a route litellm cannot place fails here
         self.model = litellm_route(model, provider)
+        self.max_in_flight = max_in_flight
+        self._slots = _slots(self.endpoint.url or self.model, max_in_flight)
+        self.time_limit_s = (max_retries + 1) * timeout_s + sum(backoff_s * 2**i for i in range(max_retries))
         if api_key is None and api_base is not None:
             api_key = "EMPTY"
         keys = {"api_base": api_base, "api_key": api_key}
@@ -443,7 +513,7 @@ class OpenAIUser(UserSimulator):
     def reset(self, task: Task, rng: np.random.Generator) -> str | dict:
         # With user tools (telecom) tau2's simulator also switches to its tool-use guidelines.
         self._user = Tau2UserSimulator(tools=list(self.tools) or None, instructions=str(task.user_scenario),
-                                       llm=self.model, llm_args=self.llm_args)
+                                       llm=self.model, llm_args=dict(self.llm_args))
         self._user.set_seed(int(rng.integers(2**31)))
         return super().reset(task, rng)
 
@@ -451,24 +521,42 @@ class OpenAIUser(UserSimulator):
         history = [_tau2_message(m) for m in dialogue]
         state = UserState(system_messages=[SystemMessage(role="system", content=self._user.system_prompt)],
                           messages=history[:-1])
-        error: Exception | None = None
+        failures: list[str] = []
         for attempt in range(self.max_retries + 1):
             try:
-                message, _ = self._user.generate_next_message(history[-1], state.model_copy(deep=True))
-                if message.tool_calls:
-                    return {"role": "user", "content": message.content, "tool_calls": [
-                        {"id": c.id, "type": "function", "function": {"name": c.name, "arguments": c.arguments}}
-                        for c in message.tool_calls]}
-                return message.content or "..."
-            except Exception as exc:  # litellm raises its own hierarchy; any failure here is an endpoint failure
-                error = exc
-                if attempt < self.max_retries:
-                    time.sleep(self.backoff_s * 2**attempt)
+                message = self._attempt(history[-1], state)
+            except Exception as exc:  # litellm raises its own hierarchy, tau2 asserts: any failure is the endpoint's
+                kind, error = failure_kind(exc), exc
+                failures.append(kind)
+                if kind == "client_error" or attempt == self.max_retries:
+                    break
+                time.sleep(self.backoff_s * 2**attempt)
+                continue
+            if message.tool_calls:
+                return {"role": "user", "content": message.content, "tool_calls": [
+                    {"id": c.id, "type": "function", "function": {"name": c.name, "arguments": c.arguments}}
+                    for c in message.tool_calls]}
+            return message.content or "..."
         raise UserSimulatorError(
             f"user simulator endpoint {self.endpoint.url or self.api_base} (model {self.endpoint.served_model!r}, "
-            f"litellm route {self.model!r}) failed after {self.max_retries + 1} "
-            f"attempts: {type(error).__name__}: {error}"
+            f"litellm route {self.model!r}) failed after {len(failures)} attempt{'s' * (len(failures) > 1)} "
+            f"({', '.join(failures)}): {type(error).__name__}: {' '.join(str(error).split())[:300]}", kind=kind,
         ) from error
+
+    def _attempt(self, last, state: UserState):
+        """One call within ``timeout_s``, the wait for an in-flight slot included; the server's usage is counted."""
+        deadline = time.monotonic() + self.timeout_s
+        if not self._slots.acquire(timeout=self.timeout_s):
+            raise UserSimulatorError(f"no free request slot within {self.timeout_s:g} s ({self.max_in_flight} calls "
+                                     f"in flight)", kind="timeout")
+        try:
+            self._user.llm_args["timeout"] = max(0.1, deadline - time.monotonic())
+            message, _ = self._user.generate_next_message(last, state.model_copy(deep=True))
+        finally:
+            self._slots.release()
+        usage = message.usage or {}
+        self._count(usage.get("prompt_tokens"), usage.get("completion_tokens"))
+        return message
 
 
 def _tau2_message(message: dict):

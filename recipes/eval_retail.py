@@ -109,7 +109,8 @@ def results(a: EvalArguments, path: str, attn: str, episodes: list[dict], logged
     per_task: dict[str, list[float]] = defaultdict(list)
     faults: dict[str, list[str]] = defaultdict(list)  # task -> termination reasons of its faulted episodes
     first_fault = None
-    for e in (e for e in episodes if e["mode"] == "eval"):
+    evaluated = [e for e in episodes if e["mode"] == "eval"]
+    for e in evaluated:
         task_id = str(e["row"]["task_id"])
         if e.get("termination_reason") in FAILURES:
             faults[task_id].append(e["termination_reason"])
@@ -132,9 +133,20 @@ def results(a: EvalArguments, path: str, attn: str, episodes: list[dict], logged
         "reward_mean@1": mean("reward_mean"), **{f"pass^{j}": mean(f"pass^{j}") for j in range(1, k + 1)},
         "faulted_episodes": sum(map(len, faults.values())),
         "faults": dict(Counter(reason for reasons in faults.values() for reason in reasons)),
+        "user_usage": _user_usage(evaluated),
         "trainer_logged_val_reward_mean@1": logged.get("eval_traces/val_reward_mean@1"),
         "per_task": rows,
     }
+
+
+def _user_usage(episodes: list[dict]) -> dict:
+    """The user simulator's calls and tokens over the run, and per episode (what pricing a run needs)."""
+    totals = Counter()
+    for e in episodes:
+        totals.update(e.get("user_usage") or {})
+    n = max(len(episodes), 1)
+    return {**{k: totals[k] for k in ("calls", "prompt_tokens", "completion_tokens")},
+            **{f"{k}_per_episode": round(totals[k] / n, 1) for k in ("calls", "prompt_tokens", "completion_tokens")}}
 
 
 def _task_row(task_id: str, rewards: list[float], faulted: int, k: int) -> dict:
@@ -170,6 +182,11 @@ def print_table(res: dict) -> None:
         print("| " + " | ".join(cell(row[h]) for h in head) + " |")
     scores = ", ".join(f"pass^{j} = {cell(res[f'pass^{j}'])}" for j in range(1, k + 1))
     print(f"\n{res['domain']}/{res['split']}, {res['tasks']} tasks x {k} trials: {scores}")
+    usage = res["user_usage"]
+    if usage["calls"]:
+        print(f"user simulator: {usage['calls']} calls, {usage['prompt_tokens']} prompt and "
+              f"{usage['completion_tokens']} completion tokens ({usage['prompt_tokens_per_episode']:.0f} and "
+              f"{usage['completion_tokens_per_episode']:.0f} per episode)")
     if res["faulted_episodes"]:
         reasons = ", ".join(f"{r}: {n}" for r, n in res["faults"].items())
         print(f"{res['faulted_episodes']} episodes ended by an infrastructure fault ({reasons}) are counted here and "

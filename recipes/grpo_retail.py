@@ -189,8 +189,8 @@ def main(argv: list[str] | None = None, callbacks: tuple = ()) -> dict:
 def summarize(trainer, model_path: str, attn: str, seconds: float, interrupted: bool) -> dict:
     history = trainer.state.log_history
 
-    def series(key):
-        return [(row["step"], row[key]) for row in history if key in row]
+    def series(key):  # a batch with no scored episode logs no reward (None or NaN): not a point of the curve
+        return [(row["step"], row[key]) for row in history if row.get(key) is not None and row[key] == row[key]]
 
     return {
         "model": model_path,
@@ -202,8 +202,18 @@ def summarize(trainer, model_path: str, attn: str, seconds: float, interrupted: 
         "trajectory_reward_proxy": series("traces/trajectory_reward_proxy"),
         "val_reward_mean@1": series("eval_traces/val_reward_mean@1"),
         "eval_success_rate": series("eval_episode/success_rate"),
+        "failed_ratio": series("episode/failed_ratio"),
+        "user_prompt_tokens_per_episode": series("user/prompt_tokens_mean"),
+        "user_completion_tokens_per_episode": series("user/completion_tokens_mean"),
         "output_dir": trainer.args.output_dir,
     }
+
+
+def user_tokens(summary: dict) -> str:
+    prompt, completion = summary["user_prompt_tokens_per_episode"], summary["user_completion_tokens_per_episode"]
+    if not prompt or not prompt[-1][1]:
+        return "none (no LLM user)"
+    return f"{prompt[-1][1]:.0f} prompt + {completion[-1][1]:.0f} completion (step {prompt[-1][0]})"
 
 
 def print_summary(summary: dict) -> None:
@@ -227,6 +237,8 @@ def print_summary(summary: dict) -> None:
         ("eval success rate, first -> last", before_after("eval_success_rate")),
         ("train reward, first -> last batch", before_after("train_reward")),
         ("trajectory reward proxy", last("trajectory_reward_proxy")),
+        ("failed episodes (infrastructure), last batch", last("failed_ratio")),
+        ("user simulator tokens per episode, last batch", user_tokens(summary)),
         ("output_dir", summary["output_dir"]),
     ]
     width = max(len(k) for k, _ in rows)

@@ -26,12 +26,18 @@ class RecipeError(Exception):
 
 
 def run_main(main: Callable[[], object]) -> None:
-    """Run a recipe's main; a RecipeError becomes `error: ...` on stderr and exit status 2."""
+    """Run a recipe's main; a RecipeError becomes `error: ...` on stderr and exit status 2, a run that stopped
+    because every episode of a batch failed (`trainer.episode.AllEpisodesFailed`) the same with exit status 1."""
+    from trainer.episode import AllEpisodesFailed
+
     try:
         main()
     except RecipeError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
+    except AllEpisodesFailed as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(1)
 
 
 def cache_dir() -> Path:

@@ -24,6 +24,7 @@ The trainer plugs into GRPOTrainer through its public (experimental) `rollout_fu
 from __future__ import annotations
 
 import contextlib
+import logging
 import warnings
 from typing import Any
 
@@ -200,3 +201,16 @@ def scored_sequences(batch: dict[str, Any]) -> list[tuple[list[int], list[int]]]
         mask = [0] * int(pm.sum()) + lm[cm.bool()].tolist()
         out.append((ids, [int(m) for m in mask]))
     return out
+
+
+class _DropUnscoredWarning(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "All reward functions returned None" not in record.getMessage()
+
+
+def silence_unscored_warning() -> None:
+    """TRL warns, in several lines per completion, when every reward function returned None: here that is an
+    episode an infrastructure fault ended, which the rollout worker has already reported in one line."""
+    grpo_logger = logging.getLogger("trl.trainer.grpo_trainer")
+    if not any(isinstance(f, _DropUnscoredWarning) for f in grpo_logger.filters):
+        grpo_logger.addFilter(_DropUnscoredWarning())

@@ -11,12 +11,17 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-# Reasons an episode can end. "complete": the env terminated it (agent or user stop, task done); the rest are
-# truncations: a budget or the env's own limit cut it, or something failed and the episode scores 0.
+# Reasons an episode can end. "complete": the env terminated it (agent or user stop, task done); truncations: a
+# budget or the env's own limit cut it (reward 0, a real outcome of the policy); failures: the infrastructure broke
+# (the user simulator's endpoint, the env, a rendering), so the episode measured nothing: no reward, no loss, counted.
 COMPLETE = "complete"
 TRUNCATIONS = ("max_turns", "max_episode_tokens", "max_new_tokens_per_turn", "env_truncated")
-FAILURES = ("env_error", "env_timeout", "malformed_observation", "render_error")
+FAILURES = ("user_error", "env_error", "env_timeout", "malformed_observation", "render_error")
 REASONS = (COMPLETE, *TRUNCATIONS, *FAILURES)
+
+
+class AllEpisodesFailed(RuntimeError):
+    """Every episode of a batch ended by an infrastructure fault: there is nothing to train on or score."""
 
 
 @dataclass
@@ -50,6 +55,11 @@ class Episode:
     @property
     def truncated(self) -> bool:
         return self.reason in TRUNCATIONS
+
+    @property
+    def failed(self) -> bool:
+        """Ended by an infrastructure fault (`FAILURES`): its reward 0 is not a score."""
+        return self.reason in FAILURES
 
     def add_sampled(self, ids: list[int], logprobs: list[float] | None) -> None:
         self.completion_ids += ids

@@ -1,11 +1,14 @@
 """Episode metrics (gathered over processes) and the episode JSONL log.
 
 Names logged per generation batch (TRL prefixes `eval_` in evaluation):
-- `episode/reward_mean`, `episode/reward_std`, `episode/success_rate`, `episode/truncated_ratio`,
+- `episode/reward_mean`, `episode/reward_std`, `episode/success_rate` over the episodes that did not fail (an
+  infrastructure fault, `episode.FAILURES`, is no score), `episode/failed_ratio`, `episode/truncated_ratio`,
   `episode/termination/<reason>` (fraction of episodes, for every reason in `episode.REASONS`);
 - `episode/turns_mean`, `episode/tool_calls_mean`, `episode/invalid_actions_mean` (env counters when the env
   reports them, else counted from the parsed actions / 0);
 - `tokens/agent_mean` (sampled, loss-carrying), `tokens/context_mean` (prompt + observations + template);
+- `user/calls_mean`, `user/prompt_tokens_mean`, `user/completion_tokens_mean`: the user simulator's calls and tokens
+  per episode (the env's `user_*` counters; an endpoint's own usage figures), what an LLM user costs;
 - the paper's traces: `traces/val_reward_mean@1` (eval batches), `traces/train_score_proxy` (training batch mean of
   the reward the advantages are computed from) and `traces/trajectory_reward_proxy` (rolling mean of raw episode
   rewards over the last `reward_window` training episodes).
@@ -23,6 +26,8 @@ import torch
 
 from trainer.episode import REASONS, Episode
 
+USER_USAGE = ("calls", "prompt_tokens", "completion_tokens")  # the env's `user_<name>` counters
+
 
 def tool_calls(e: Episode) -> list[dict]:
     return [c for m in e.messages if m.get("role") == "assistant" for c in (m.get("tool_calls") or [])]
@@ -31,7 +36,13 @@ def tool_calls(e: Episode) -> list[dict]:
 def episode_numbers(e: Episode, success_threshold: float) -> list[float]:
     calls = e.counter("tool_calls", default=float(len(tool_calls(e))))
     return [e.reward, float(e.reward >= success_threshold), float(e.truncated), float(e.turns), calls,
-            e.counter("invalid_actions"), float(e.agent_tokens), float(len(e) - e.agent_tokens)]
+            e.counter("invalid_actions"), float(e.agent_tokens), float(len(e) - e.agent_tokens), float(e.failed),
+            *(e.counter(f"user_{k}") for k in USER_USAGE)]
+
+
+def user_usage(e: Episode) -> dict[str, int]:
+    """The user simulator's calls and tokens in this episode, as far as the env's last info counted them."""
+    return {k: int(e.counter(f"user_{k}")) for k in USER_USAGE}
 
 
 def episode_record(e: Episode, step: int, mode: str, process_index: int) -> dict[str, Any]:
@@ -41,14 +52,16 @@ def episode_record(e: Episode, step: int, mode: str, process_index: int) -> dict
         "termination_reason": e.reason, "env_termination_reason": e.info.get("termination_reason"),
         "error": e.error, "turns": e.turns, "tool_calls": tool_calls(e), "reward_info": e.info.get("reward_info"),
         "invalid_actions": e.info.get("invalid_actions"), "prompt_tokens": len(e.prompt_ids),
-        "agent_tokens": e.agent_tokens, "context_tokens": len(e) - e.agent_tokens, "messages": e.messages,
+        "agent_tokens": e.agent_tokens, "context_tokens": len(e) - e.agent_tokens, "user_usage": user_usage(e),
+        "messages": e.messages,
     }
 
 
 class EpisodeMetrics:
     """Turns a batch of (process-local) episodes into global scalar metrics; keeps the rolling reward window."""
 
-    NUMBERS = ("reward", "success", "truncated", "turns", "tool_calls", "invalid_actions", "agent", "context")
+    NUMBERS = ("reward", "success", "truncated", "turns", "tool_calls", "invalid_actions", "agent", "context", "failed",
+               *(f"user_{k}" for k in USER_USAGE))
 
     def __init__(self, accelerator, success_threshold: float, reward_window: int):
         self.accelerator, self.success_threshold = accelerator, success_threshold
@@ -58,25 +71,29 @@ class EpisodeMetrics:
         local = torch.tensor([episode_numbers(e, self.success_threshold) for e in episodes], dtype=torch.float64)
         table = self.accelerator.gather(local.to(self.accelerator.device)).cpu()
         col = dict(zip(self.NUMBERS, table.T, strict=True))
-        reward = col["reward"]
+        scored = col["failed"] == 0
+        reward, n = col["reward"][scored], len(col["reward"])
+        nan = float("nan")  # a batch with no scored episode has no reward (the trainer then stops)
         out = {
-            "episode/reward_mean": reward.mean().item(),
+            "episode/reward_mean": reward.mean().item() if reward.numel() else nan,
             "episode/reward_std": reward.std().item() if reward.numel() > 1 else 0.0,
-            "episode/success_rate": col["success"].mean().item(),
+            "episode/success_rate": col["success"][scored].mean().item() if reward.numel() else nan,
+            "episode/failed_ratio": col["failed"].mean().item(),
             "episode/truncated_ratio": col["truncated"].mean().item(),
             "episode/turns_mean": col["turns"].mean().item(),
             "episode/tool_calls_mean": col["tool_calls"].mean().item(),
             "episode/invalid_actions_mean": col["invalid_actions"].mean().item(),
             "tokens/agent_mean": col["agent"].mean().item(),
             "tokens/context_mean": col["context"].mean().item(),
+            **{f"user/{k}_mean": col[f"user_{k}"].mean().item() for k in USER_USAGE},
         }
         # Every reason every time (zeros included), so averages over several steps at a log stay fractions.
         reasons = Counter(self._gather_objects([e.reason for e in episodes]))
-        out.update({f"episode/termination/{r}": reasons.get(r, 0) / len(reward) for r in REASONS})
+        out.update({f"episode/termination/{r}": reasons.get(r, 0) / n for r in REASONS})
         if mode == "train":
             self.window.extend(reward.tolist())
             out["traces/train_score_proxy"] = out["episode/reward_mean"]
-            out["traces/trajectory_reward_proxy"] = sum(self.window) / len(self.window)
+            out["traces/trajectory_reward_proxy"] = sum(self.window) / len(self.window) if self.window else nan
         else:
             out["traces/val_reward_mean@1"] = out["episode/reward_mean"]
         return out
@@ -114,8 +131,17 @@ def step_line(logs: dict[str, Any], max_steps: int | None = None) -> str | None:
     step = logs.get("step")
     head = ("eval" if prefix else "step") + ("" if step is None else f" {step}" + (f"/{max_steps}" if max_steps else ""))
     tokens = (get("tokens/agent_mean") or 0.0) + (get("tokens/context_mean") or 0.0)
-    parts = [head, f"reward {get('episode/reward_mean'):.3f}", f"success {get('episode/success_rate'):.2f}",
+    def number(name, spec):  # a batch whose episodes all failed has no reward (NaN, or left out of the log)
+        value = get(name)
+        return "n/a" if value is None or value != value else format(value, spec)
+
+    parts = [head, f"reward {number('episode/reward_mean', '.3f')}", f"success {number('episode/success_rate', '.2f')}",
              f"turns {get('episode/turns_mean'):.1f}", f"tokens {tokens / 1000:.1f}K"]
+    if get("user/prompt_tokens_mean"):  # an LLM user: what it read and wrote per episode
+        user = (get("user/prompt_tokens_mean") or 0.0) + (get("user/completion_tokens_mean") or 0.0)
+        parts.append(f"user {user / 1000:.1f}K")
+    if get("episode/failed_ratio"):
+        parts.append(f"failed {get('episode/failed_ratio'):.0%}")
     for name, label in (("time/rollout_s", "rollout"), ("time/update_s", "update")):
         if get(name) is not None:
             parts.append(f"{label} {get(name):.1f} s")

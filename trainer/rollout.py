@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from trainer.episode import COMPLETE, Episode
+from trainer.episode import COMPLETE, FAILURES, Episode
 from trainer.rendering import ChatRenderer
 
 logger = logging.getLogger(__name__)
@@ -62,6 +62,13 @@ def call_all(calls: list[Callable[[], Any]], timeout: float | None, workers: int
     return results
 
 
+def failure_reason(status: str, value: Any) -> str:
+    """The reason of an episode whose env call failed: the exception's own `episode_reason` if it names one of
+    `FAILURES` (e.g. `user_error` for `envs.users.UserSimulatorError`), else `env_error` / `env_timeout`."""
+    reason = getattr(value, "episode_reason", None) if status == "error" else None
+    return reason if reason in FAILURES else f"env_{status}"
+
+
 class RolloutWorker:
     """Owns the env pool and the agent loop. `generate` is the trainer's batched single-turn generate."""
 
@@ -73,6 +80,7 @@ class RolloutWorker:
         self.live: list[Episode] = []  # the episodes of the generate call in flight (an expert policy reads them)
         self.generate_calls = 0  # per process; equal on every process by construction (tests check it)
         self.padded_prompts = 0
+        self._timeout = args.env_timeout_s
         self._seed = args.seed * 1_000_003 + (accelerator.process_index if accelerator else 0) * 7919
 
     def run(self, rows: list[dict[str, Any]]) -> list[Episode]:
@@ -90,6 +98,7 @@ class RolloutWorker:
         while len(self.pool) < len(rows):
             self.pool.append(self.env_factory())
         envs = self.pool[: len(rows)]
+        self._timeout = self._env_time_limit(envs[0]) if envs else self.args.env_timeout_s
         self._reset(episodes, envs)
         while (n := self._global_max(sum(not e.done for e in episodes))) > 0:
             live = [(e, env) for e, env in zip(episodes, envs, strict=True) if not e.done]
@@ -97,7 +106,18 @@ class RolloutWorker:
             self._step([(e, env, a) for (e, env), a in zip(live, actions, strict=True) if not e.done])
         broken = {id(env) for e, env in zip(episodes, envs, strict=True) if e.reason in ("env_timeout", "env_error")}
         self.pool = [env for env in self.pool if id(env) not in broken]  # replaced by fresh ones next batch
+        for e in episodes:
+            if e.failed:  # one line per lost episode; episodes.jsonl has the whole error
+                logger.warning("episode of task %s ended by %s: %s", e.row.get("task_id"), e.reason, e.error)
         return episodes
+
+    def _env_time_limit(self, env: Any) -> float | None:
+        """`env_timeout_s` plus the time the env says its user simulator may take (`user_time_limit_s`, e.g. an
+        endpoint's timeout times its attempts): a slow but bounded user call fails by its own error, not here."""
+        user_limit = getattr(getattr(env, "unwrapped", env), "user_time_limit_s", None)
+        if self.args.env_timeout_s is None or not isinstance(user_limit, int | float):
+            return self.args.env_timeout_s
+        return self.args.env_timeout_s + user_limit
 
     def _global_max(self, n: int) -> int:
         if self.accelerator is None or self.accelerator.num_processes == 1:
@@ -109,11 +129,10 @@ class RolloutWorker:
         for e, env in zip(episodes, envs, strict=True):
             self._seed += 1
             calls.append(lambda env=env, e=e, seed=self._seed: env.reset(seed=seed, options=e.row))
-        for e, (status, value) in zip(episodes, call_all(calls, self.args.env_timeout_s, self.args.env_workers),
-                                      strict=True):
+        for e, (status, value) in zip(episodes, call_all(calls, self._timeout, self.args.env_workers), strict=True):
             if status != "ok":
                 e.prompt_ids = self.renderer.end_of_turn_ids[:1]
-                e.finish(f"env_{status}", error=f"reset: {value!r}")
+                e.finish(failure_reason(status, value), error=f"reset: {value!r}")
                 continue
             observation, info = value if isinstance(value, tuple) and len(value) == 2 else (value, {})
             e.info = info if isinstance(info, dict) else {}
@@ -165,10 +184,10 @@ class RolloutWorker:
 
     def _step(self, batch: list[tuple[Episode, Any, dict]]) -> None:
         calls = [lambda env=env, a=a: env.step(a) for _, env, a in batch]
-        results = call_all(calls, self.args.env_timeout_s, self.args.env_workers)
+        results = call_all(calls, self._timeout, self.args.env_workers)
         for (e, _, _), (status, value) in zip(batch, results, strict=True):
             if status != "ok":
-                e.finish(f"env_{status}", error=f"step: {value!r}")
+                e.finish(failure_reason(status, value), error=f"step: {value!r}")
             elif not (isinstance(value, tuple) and len(value) == 5):
                 e.finish("malformed_observation", error=f"step returned {str(value)[:200]!r}")
             else:

@@ -28,7 +28,7 @@ from trl import GRPOTrainer
 from trainer import adapter
 from trainer.cached_generate import CachedGenerate
 from trainer.config import MultiTurnGRPOConfig
-from trainer.episode import Episode
+from trainer.episode import AllEpisodesFailed, Episode
 from trainer.metrics import EpisodeMetrics, step_line
 from trainer.packing import UpdatePacker
 from trainer.rendering import ChatRenderer
@@ -37,9 +37,11 @@ from trainer.rollout import RolloutWorker
 EPISODES_FILE = "episodes.jsonl"
 
 
-def env_reward(prompts, completions, env_reward, **kwargs) -> list[float]:
-    """The environment's episode reward, passed through from the rollout (TRL logs it as `rewards/env_reward`)."""
-    return [float(r) for r in env_reward]
+def env_reward(prompts, completions, env_reward, **kwargs) -> list[float | None]:
+    """The environment's episode reward, passed through from the rollout (TRL logs it as `rewards/env_reward`).
+    None for an episode an infrastructure fault ended: TRL leaves it out of its group's baseline and gives it no
+    advantage, instead of scoring it 0."""
+    return [None if r is None else float(r) for r in env_reward]
 
 
 def _check_dataset(name: str, dataset) -> None:
@@ -138,6 +140,7 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
         self.rollout_worker = RolloutWorker(self.env_factory, self.renderer, generate, args, self.accelerator,
                                             first_env=first_env)
         self.update_packer = UpdatePacker(args.max_packed_tokens, args.share_prefixes) if args.pack_updates else None
+        adapter.silence_unscored_warning()  # the rollout worker logs one line per failed episode instead
         self.episode_metrics = EpisodeMetrics(self.accelerator, args.success_threshold, args.reward_window)
         self.episodes_path = Path(args.output_dir) / EPISODES_FILE
         self.last_episodes: list[Episode] = []
@@ -152,22 +155,33 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
         self.last_episodes = episodes
         self._log_episodes(episodes, seconds)
         masked = self.args.mask_truncated_episodes
+        no_loss = [e.failed or (masked and e.truncated) for e in episodes]
         return adapter.rollout_output(
             prompt_ids=[e.prompt_ids for e in episodes],
             completion_ids=[e.completion_ids for e in episodes],
-            env_mask=[[0] * len(e.env_mask) if masked and e.truncated else e.env_mask for e in episodes],
+            env_mask=[[0] * len(e.env_mask) if drop else e.env_mask for e, drop in zip(episodes, no_loss, strict=True)],
             logprobs=[e.logprobs for e in episodes] if self.args.use_vllm else None,
-            env_reward=[e.reward for e in episodes],
+            env_reward=[None if e.failed else e.reward for e in episodes],
         )
 
     def _log_episodes(self, episodes: list[Episode], rollout_seconds: float) -> None:
+        """Log the batch's metrics and write its episodes. A training batch (over every process) whose episodes all
+        ended by an infrastructure fault is written whatever `log_episodes_steps` says, then stops the run with its
+        first error (checkpoints already saved stay as they are); an evaluation like it logs no reward (NaN)."""
         mode = adapter.mode(self)
-        for name, value in self.episode_metrics.compute(episodes, mode).items():
+        metrics = self.episode_metrics.compute(episodes, mode)
+        for name, value in metrics.items():
             adapter.log_metric(self, name, value, mode)
         adapter.log_metric(self, "time/rollout_s", rollout_seconds, mode)
         step, every = self.state.global_step, self.args.log_episodes_steps
-        if every and step % every == 0:
+        all_failed = mode == "train" and metrics["episode/failed_ratio"] == 1.0  # gathered: every process agrees
+        if all_failed or (every and step % every == 0):
             self.episode_metrics.write_jsonl(self.episodes_path, episodes, step, mode)
+        if all_failed:
+            first = next((f"{e.reason}: {e.error}" for e in episodes if e.failed), "on another process")
+            raise AllEpisodesFailed(f"every episode of the training batch of step {step + 1} ended by an infrastructure "
+                                    f"fault, so there is nothing to train on (first: {first}); episodes in "
+                                    f"{self.episodes_path}")
 
     def training_step(self, model, inputs, num_items_in_batch=None):
         """Times the update: the step's wall time minus the rollout that `_prepare_inputs` ran inside it."""
