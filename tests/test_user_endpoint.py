@@ -241,3 +241,35 @@ def test_transformers_serve_plays_the_user_of_graded_retail_episodes(tiny_checkp
 def test_transformers_serve_with_smollm2_plays_the_user(smollm2_checkpoint, renderer):
     tasks = ["113", "76", "81", "88"]
     check_graded(served_oracle_episodes(smollm2_checkpoint, renderer, tasks, 32, "--continuous-batching"), tasks)
+
+
+def test_user_server_benchmark_runs_both_ways_against_a_running_server(chat_server, tmp_path):
+    import user_server_benchmark
+
+    _, api_base = chat_server(fault="slow", delay=0.6)  # every call takes 0.6 s: parallel calls overlap
+    result = user_server_benchmark.main(["--api_base", api_base, "--model", "served-user", "--episodes", "4",
+                                         "--output_dir", str(tmp_path)])
+    parallel, sequential = result["runs"]["parallel"], result["runs"]["sequential"]
+    assert parallel["rewards"] == sequential["rewards"] == [1.0] * 4  # the oracle, graded by tau2
+    assert parallel["calls"] == sequential["calls"] >= 12 and (parallel["workers"], sequential["workers"]) == (4, 1)
+    assert sequential["seconds"] >= 0.6 * sequential["calls"] and result["speedup"] > 1.2
+    assert json.loads((tmp_path / "user_server_benchmark.json").read_text())["runs"] == result["runs"]
+
+
+def test_failed_episodes_are_counted_beside_the_reward_not_averaged_into_it():
+    from accelerate import Accelerator
+
+    from trainer.episode import Episode
+    from trainer.metrics import EpisodeMetrics
+
+    episodes = [Episode(row={"task_id": str(i)}, prompt_ids=[1]) for i in range(4)]
+    for e, (reason, reward) in zip(episodes, [("complete", 1.0), ("complete", 0.0), ("user_error", 0.0),
+                                              ("env_timeout", 0.0)], strict=True):
+        e.finish(reason, reward)
+    episodes[0].info = {"user_calls": 3, "user_prompt_tokens": 900, "user_completion_tokens": 30}
+    metrics = EpisodeMetrics(Accelerator(cpu=True), 1.0, 8)
+    out = metrics.compute(episodes, "train")
+    assert (out["episode/reward_mean"], out["episode/success_rate"], out["episode/failed_ratio"]) == (0.5, 0.5, 0.5)
+    assert out["traces/trajectory_reward_proxy"] == 0.5 and list(metrics.window) == [1.0, 0.0]
+    assert out["episode/termination/user_error"] == out["episode/termination/env_timeout"] == 0.25
+    assert (out["user/calls_mean"], out["user/prompt_tokens_mean"]) == (0.75, 225.0)

@@ -181,7 +181,8 @@ class MultiTurnGRPOConfig(GRPOConfig):
         default=120.0,
         metadata={
             "help": "Seconds an env `reset`/`step` may take before its episode ends with reason 'env_timeout' "
-            "(the env is then dropped from the pool). None waits forever."
+            "(the env is then dropped from the pool), on top of the time the env says its user simulator may take "
+            "(`user_time_limit_s`: an endpoint user's timeout times its attempts). None waits forever."
         },
     )
     env_workers: int = field(
