@@ -4,11 +4,8 @@ fails stops with one error and intact checkpoints; `transformers serve` plays th
 
 import json
 import logging
-import os
-import socket
 import subprocess
 import sys
-import time
 from functools import partial
 from pathlib import Path
 
@@ -26,6 +23,7 @@ sys.path.insert(0, str(ROOT / "recipes"))
 
 import grpo_retail  # noqa: E402
 import recipe_utils as ru  # noqa: E402
+import user_server_benchmark  # noqa: E402
 from chat_server import REPLY  # noqa: E402
 from test_recipes import FAST  # noqa: E402
 
@@ -185,36 +183,9 @@ def test_a_run_whose_user_calls_all_fail_stops_with_one_error_and_intact_checkpo
 # ------------------------------------------------------------------------------------------- transformers serve
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def serve(checkpoint: Path, *flags: str, timeout_s: float = 120):
-    """`transformers serve` on a free port with `checkpoint` preloaded; (process, api_base) once it answers."""
-    import urllib.request
-
-    port = free_port()
-    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    proc = subprocess.Popen(["transformers", "serve", str(checkpoint), "--port", str(port), "--host", "127.0.0.1",
-                             "--device", "cpu", "--log-level", "warning", *flags], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        assert proc.poll() is None, "transformers serve exited at start"
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{port}/v1/models", timeout=2) as r:
-                if json.load(r)["data"]:
-                    return proc, f"http://127.0.0.1:{port}/v1"
-        except OSError:
-            time.sleep(0.5)
-    proc.kill()
-    raise AssertionError(f"transformers serve did not answer within {timeout_s} s")
-
-
-def served_oracle_episodes(checkpoint: Path, renderer, tasks: list[str], max_tokens: int, *flags: str):
-    proc, api_base = serve(checkpoint, *flags)
+def served_oracle_episodes(checkpoint: Path, renderer, tasks: list[str], max_tokens: int, continuous_batching: bool):
+    """Oracle episodes whose user is `transformers serve` with `checkpoint` on a free port."""
+    proc, api_base = user_server_benchmark.start_server(str(checkpoint), continuous_batching)
     try:
         return oracle_episodes(renderer, api_base, [{"task_id": t} for t in tasks], model=str(checkpoint),
                                timeout_s=120, max_tokens=max_tokens)
@@ -234,18 +205,16 @@ def check_graded(episodes: dict, tasks: list[str]) -> None:
 def test_transformers_serve_plays_the_user_of_graded_retail_episodes(tiny_checkpoint, renderer):
     # A tiny random Llama behind the real server: HTTP, litellm, tau2's simulator and grader are the real path.
     tasks = ["113", "76", "81", "88"]
-    check_graded(served_oracle_episodes(tiny_checkpoint("llama", "llama3_1"), renderer, tasks, 8), tasks)
+    check_graded(served_oracle_episodes(tiny_checkpoint("llama", "llama3_1"), renderer, tasks, 8, False), tasks)
 
 
 @pytest.mark.slow
 def test_transformers_serve_with_smollm2_plays_the_user(smollm2_checkpoint, renderer):
     tasks = ["113", "76", "81", "88"]
-    check_graded(served_oracle_episodes(smollm2_checkpoint, renderer, tasks, 32, "--continuous-batching"), tasks)
+    check_graded(served_oracle_episodes(smollm2_checkpoint, renderer, tasks, 32, True), tasks)
 
 
 def test_user_server_benchmark_runs_both_ways_against_a_running_server(chat_server, tmp_path):
-    import user_server_benchmark
-
     _, api_base = chat_server(fault="slow", delay=0.6)  # every call takes 0.6 s: parallel calls overlap
     result = user_server_benchmark.main(["--api_base", api_base, "--model", "served-user", "--episodes", "4",
                                          "--output_dir", str(tmp_path)])
