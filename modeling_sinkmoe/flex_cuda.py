@@ -305,7 +305,9 @@ def flex_sink_attention(query, key, value, inputs: FlexInputs, scale: float, sin
     if sinks is not None:  # the zero-value sink key at local index kv_len
         if not slot_added:
             key, value = with_sink_slot(key, value, sinks)
-        score_mod = _sink_score_mod(inputs.params, sinks.float())
+        # The sink logit in the dtype flex scores in: fp32 for bf16/fp16/fp32 inputs, fp64 for fp64 (an fp32 sink
+        # there rounds the logit, ~1e-6 relative on its gradient: the fp64 checks' tolerance).
+        score_mod = _sink_score_mod(inputs.params, sinks.to(torch.promote_types(query.dtype, torch.float32)))
     block_mask = BlockMask(
         (query.shape[2], key.shape[2]),
         *inputs.tables,

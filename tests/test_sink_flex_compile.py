@@ -284,12 +284,13 @@ def test_sink_as_extra_key_is_exact_in_fp64_with_gradients(emulated_eager, windo
     visible = reference_visible(300, 300, window=window, prefix=5, padding=padding)
     ref = reference_attention(q, k2, v2, visible, sinks, scale=0.25)
     rows = visible.any(-1, keepdim=True)
-    torch.testing.assert_close(out * rows, ref * rows, atol=1e-6, rtol=0)
+    # fp64 throughout, the sink logit included (an fp32 sink logit was off by ~3e-8 here and ~1e-5 on its gradient)
+    torch.testing.assert_close(out * rows, ref * rows, atol=1e-10, rtol=0)
     grad = torch.randn(ref.shape, generator=g, dtype=torch.float64)
     got = torch.autograd.grad((out * grad * rows).sum(), [q, k2, v2, sinks])
     want = torch.autograd.grad((ref * grad * rows).sum(), [q, k2, v2, sinks])
     for name, a, b in zip("qkvs", got, want, strict=True):
-        assert (a - b).abs().max() < 1e-5, (name, (a - b).abs().max().item())
+        assert (a - b).abs().max() < 1e-10, (name, (a - b).abs().max().item())
 
 
 def test_mask_lengths_must_match_query_and_key(monkeypatch):
