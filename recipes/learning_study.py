@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -51,7 +52,12 @@ class StudyArguments:
         "help": "Train the learning_rate 0 controls. False: the start checkpoint stands in for each control's final "
                 "model (a run at learning rate 0 leaves the weights unchanged); only the controls' curves are lost."})
     jobs: int = field(default=2, metadata={"help": "Processes at a time; each gets cores / jobs threads."})
-    timeout_s: float = field(default=3600.0, metadata={"help": "Time limit of one run or evaluation process."})
+    timeout_s: float = field(default=3600.0, metadata={
+        "help": "Time limit of one run or evaluation process. A GRPO run past it is stopped as Ctrl-C stops it "
+                "(after its step, with a checkpoint) and resumed from its last checkpoint, `resume_attempts` times."})
+    resume_attempts: int = field(default=3, metadata={"help": "Resumes of a GRPO run that ran out of time."})
+    stop_grace_s: float = field(default=600.0, metadata={
+        "help": "Seconds a run past its time limit gets to finish its step and save before it is killed."})
     output_dir: str = field(default="outputs/learning-study", metadata={"help": "Where runs, evals and results go."})
     reuse_finished: bool = field(default=False, metadata={
         "help": "Skip runs and evaluations whose results are already in output_dir (resume an interrupted study)."})
@@ -71,9 +77,15 @@ def eval_command(study: StudyArguments, cfg, model: str, out: Path, seed: int, t
 
 
 def train_command(study: StudyArguments, model: str, out: Path, seed: int, lr: float | None) -> list[str]:
+    """A GRPO run that checkpoints after every round of rollouts (`num_iterations` steps), so that a run stopped
+    at its time limit resumes at a round boundary (`resumed`)."""
+    import grpo_retail
+
+    _, args, _ = grpo_retail.parse_args(["--config", study.config, "--output_dir", str(out)])
     cmd = [sys.executable, str(HERE / "grpo_retail.py"), "--config", study.config, "--model_name_or_path", model,
            "--seed", str(seed), "--output_dir", str(out), "--overwrite_output_dir", "true", "--eval_strategy", "no",
-           "--eval_on_start", "false", "--save_strategy", "no", "--disable_tqdm", "true"]
+           "--eval_on_start", "false", "--save_strategy", "steps", "--save_steps", str(args.num_iterations),
+           "--save_total_limit", "1", "--disable_tqdm", "true"]
     if lr is not None:
         cmd += ["--learning_rate", str(lr)]
     if study.max_steps is not None:
@@ -81,24 +93,63 @@ def train_command(study: StudyArguments, model: str, out: Path, seed: int, lr: f
     return cmd
 
 
+def finished(out: Path) -> bool:
+    """An evaluation's results, or a training run's summary that was not interrupted."""
+    if (out / "results.json").exists():
+        return True
+    summary = out / "summary.json"
+    return summary.exists() and not json.loads(summary.read_text()).get("interrupted", False)
+
+
+def resumed(cmd: list[str]) -> list[str]:
+    """The same GRPO run, continued from the last complete checkpoint in its output_dir."""
+    kept = [a for i, a in enumerate(cmd) if a != "--overwrite_output_dir" and cmd[i - 1] != "--overwrite_output_dir"]
+    return kept if "--resume_from_checkpoint" in kept else [*kept, "--resume_from_checkpoint", "true"]
+
+
+def run_bounded(cmd: list[str], log, env: dict, timeout_s: float, grace_s: float) -> int | str:
+    """Run `cmd` to its end, or past `timeout_s` send it SIGINT (the recipes' Ctrl-C: finish the step, save, stop)
+    and kill it only if it has not stopped `grace_s` later; the exit status, or "timeout"."""
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        return "timeout"
+
+
 def run_jobs(jobs: list[tuple[str, list[str], Path]], study: StudyArguments) -> None:
-    """Run `(name, command, log)` jobs, `study.jobs` at a time; a job that fails or times out stops the study."""
+    """Run `(name, command, log)` jobs, `study.jobs` at a time. A training job (a GRPO run, which checkpoints: it
+    names `--save_steps`) that runs out of time is resumed from its last checkpoint up to `resume_attempts` times; a
+    job that fails, or runs out of time for good, stops the study."""
     threads = max(1, (os.cpu_count() or 1) // study.jobs)
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
 
     def one(job):
         name, cmd, log = job
         out = Path(cmd[cmd.index("--output_dir") + 1])
-        if study.reuse_finished and ((out / "results.json").exists() or (out / "summary.json").exists()):
+        training = "--save_steps" in cmd
+        if study.reuse_finished and finished(out):
             print(f"  {name}: reused from {out}", flush=True)
             return
+        if study.reuse_finished and training and ru.complete_checkpoints(str(out)):
+            cmd = resumed(cmd)  # an earlier study stopped inside this run: go on from its checkpoint
         log.parent.mkdir(parents=True, exist_ok=True)
         start = time.perf_counter()
         with log.open("w") as f:
-            try:
-                rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env, timeout=study.timeout_s).returncode
-            except subprocess.TimeoutExpired:
-                rc = "timeout"
+            for _ in range(1 + (study.resume_attempts if training else 0)):
+                rc = run_bounded(cmd, f, env, study.timeout_s, study.stop_grace_s)
+                if rc != "timeout" or finished(out) or not ru.complete_checkpoints(str(out)):
+                    break
+                print(f"  {name}: out of time ({study.timeout_s:.0f} s), resuming from its checkpoint", flush=True)
+                cmd = resumed(cmd)
+        if rc == "timeout" and finished(out):
+            rc = 0  # it finished its last step in the grace period
         print(f"  {name}: {'ok' if rc == 0 else f'FAILED ({rc})'} in {time.perf_counter() - start:.0f} s", flush=True)
         if rc != 0:
             raise ru.RecipeError(f"{name} failed ({rc}); see {log}")

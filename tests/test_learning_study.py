@@ -68,3 +68,54 @@ def test_grpo_ends_above_its_control_over_three_seeds(tmp_path):
     result = learning_study.main(["--seeds", "0", "1", "2", "--heldout_tasks", "0", "--output_dir", str(tmp_path)])
     assert result["mean_delta_grpo"] > 0.05, result
     assert result["mean_after_grpo"] > result["mean_after_control"], result
+
+
+# A stand-in for a GRPO run (the recipe's own Ctrl-C and resume are tested in test_recipes.py): it saves a complete
+# checkpoint, then trains until SIGINT, which it answers as the recipe does (summary marked interrupted, exit 0);
+# resumed, it finishes. With "--ignore_sigint" it never stops by itself.
+STAND_IN = r'''
+import json, signal, sys, time
+from pathlib import Path
+argv = sys.argv[1:]
+out = Path(argv[argv.index("--output_dir") + 1])
+with (out.parent / "calls.jsonl").open("a") as f:
+    f.write(json.dumps(argv) + "\n")
+if "--resume_from_checkpoint" in argv:
+    (out / "summary.json").write_text(json.dumps({"interrupted": False}))
+    sys.exit(0)
+(out / "checkpoint-6").mkdir(parents=True)
+(out / "checkpoint-6" / "CHECKPOINT_COMPLETE").write_text("")
+def stop(*_):
+    (out / "summary.json").write_text(json.dumps({"interrupted": True}))
+    sys.exit(0)
+signal.signal(signal.SIGINT, signal.SIG_IGN if "--ignore_sigint" in argv else stop)
+print("training", flush=True)
+while True:
+    time.sleep(0.05)
+'''
+
+
+def test_a_run_out_of_time_is_stopped_with_a_checkpoint_and_resumed_not_lost(tmp_path):
+    script = tmp_path / "grpo_stand_in.py"
+    script.write_text(STAND_IN)
+    cmd = [sys.executable, str(script), "--output_dir", str(tmp_path / "grpo-0"), "--overwrite_output_dir", "true",
+           "--save_steps", "6"]
+    study = learning_study.StudyArguments(timeout_s=3, stop_grace_s=10, jobs=1, output_dir=str(tmp_path))
+    learning_study.run_jobs([("grpo seed 0", cmd, tmp_path / "grpo-0.log")], study)
+    assert json.loads((tmp_path / "grpo-0" / "summary.json").read_text()) == {"interrupted": False}
+    first, second = [json.loads(line) for line in (tmp_path / "calls.jsonl").read_text().splitlines()]
+    assert first == cmd[2:]
+    assert second == [a for a in cmd[2:] if a not in ("--overwrite_output_dir", "true")] + [
+        "--resume_from_checkpoint", "true"]  # the same run, from its checkpoint
+
+
+def test_a_run_that_ignores_the_stop_is_killed_and_fails_the_study(tmp_path):
+    script = tmp_path / "grpo_stand_in.py"
+    script.write_text(STAND_IN)
+    (tmp_path / "grpo-0").mkdir()
+    cmd = [sys.executable, str(script), "--output_dir", str(tmp_path / "grpo-0"), "--save_steps", "6",
+           "--ignore_sigint"]
+    study = learning_study.StudyArguments(timeout_s=2, stop_grace_s=1, resume_attempts=0, jobs=1,
+                                          output_dir=str(tmp_path))
+    with pytest.raises(learning_study.ru.RecipeError, match=r"grpo seed 0 failed \(timeout\)"):
+        learning_study.run_jobs([("grpo seed 0", cmd, tmp_path / "grpo-0.log")], study)
