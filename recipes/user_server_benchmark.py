@@ -77,6 +77,15 @@ def start_server(checkpoint: str, continuous_batching: bool, timeout_s: float = 
     raise ru.RecipeError(f"transformers serve did not answer within {timeout_s:.0f} s")
 
 
+def warm_up(api_base: str, model: str) -> None:
+    """Import litellm and load the retail domain once, so that neither timed run pays for it (no call is made)."""
+    import gymnasium
+
+    import envs  # noqa: F401  (registers the ids)
+
+    gymnasium.make("SinkFlex/Tau2Retail-v0", user="openai", model=model, api_base=api_base).close()
+
+
 def run_episodes(a: UserServerArguments, api_base: str, model: str, workers: int) -> dict:
     import gymnasium
     from transformers import AutoTokenizer
@@ -135,6 +144,7 @@ def main(argv: list[str] | None = None) -> dict:
     if model is None:
         raise ru.RecipeError("--api_base needs --model, the name the server serves")
     try:
+        warm_up(api_base, model)
         runs = {}
         for name in a.runs:
             runs[name] = run_episodes(a, api_base, model, a.episodes if name == "parallel" else 1)

@@ -284,6 +284,8 @@ def _run_variants(monkeypatch, fn):
     return results
 
 
+@pytest.mark.slow  # 35-50 s; the default run compares logits with eager, padded, on tiny Llama/Qwen3/gpt-oss
+# (tests/test_sink_flex_models.py) and runs SmolLM2's own config through a training step (tests/test_swap_in.py)
 def test_logits_match_eager_with_left_padding(smollm2_checkpoint, monkeypatch):
     """No grad, 2 x 512 slots, row 1 left-padded by 150: sdpa and sink_flex logits equal eager's on every real token,
     and sink_flex's padded row equals the same tokens run alone (the padding is masked, not attended)."""

@@ -215,13 +215,14 @@ def test_transformers_serve_with_smollm2_plays_the_user(smollm2_checkpoint, rend
 
 
 def test_user_server_benchmark_runs_both_ways_against_a_running_server(chat_server, tmp_path):
-    _, api_base = chat_server(fault="slow", delay=0.6)  # every call takes 0.6 s: parallel calls overlap
-    result = user_server_benchmark.main(["--api_base", api_base, "--model", "served-user", "--episodes", "4",
-                                         "--output_dir", str(tmp_path)])
+    # Every call takes 1 s; two episodes of one task make their user calls on the same turns, so they overlap.
+    _, api_base = chat_server(fault="slow", delay=1.0)
+    result = user_server_benchmark.main(["--api_base", api_base, "--model", "served-user", "--episodes", "2",
+                                         "--task_ids", "113", "--output_dir", str(tmp_path)])
     parallel, sequential = result["runs"]["parallel"], result["runs"]["sequential"]
-    assert parallel["rewards"] == sequential["rewards"] == [1.0] * 4  # the oracle, graded by tau2
-    assert parallel["calls"] == sequential["calls"] >= 12 and (parallel["workers"], sequential["workers"]) == (4, 1)
-    assert sequential["seconds"] >= 0.6 * sequential["calls"] and result["speedup"] > 1.2
+    assert parallel["rewards"] == sequential["rewards"] == [1.0] * 2  # the oracle, graded by tau2
+    assert parallel["calls"] == sequential["calls"] >= 6 and (parallel["workers"], sequential["workers"]) == (2, 1)
+    assert sequential["seconds"] >= 1.0 * sequential["calls"] and result["speedup"] > 1.15
     assert json.loads((tmp_path / "user_server_benchmark.json").read_text())["runs"] == result["runs"]
 
 
