@@ -141,12 +141,13 @@ def results(a: EvalArguments, path: str, attn: str, episodes: list[dict], logged
 
 def _user_usage(episodes: list[dict]) -> dict:
     """The user simulator's calls and tokens over the run, and per episode (what pricing a run needs)."""
+    from trainer.metrics import USER_USAGE
+
     totals = Counter()
     for e in episodes:
         totals.update(e.get("user_usage") or {})
     n = max(len(episodes), 1)
-    return {**{k: totals[k] for k in ("calls", "prompt_tokens", "completion_tokens")},
-            **{f"{k}_per_episode": round(totals[k] / n, 1) for k in ("calls", "prompt_tokens", "completion_tokens")}}
+    return {**{k: totals[k] for k in USER_USAGE}, **{f"{k}_per_episode": round(totals[k] / n, 1) for k in USER_USAGE}}
 
 
 def _task_row(task_id: str, rewards: list[float], faulted: int, k: int) -> dict:
