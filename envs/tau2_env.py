@@ -21,6 +21,7 @@ from tau2.data_model.message import AssistantMessage, ToolCall, UserMessage
 from tau2.data_model.simulation import SimulationRun, TerminationReason
 from tau2.data_model.tasks import Task
 from tau2.evaluator.evaluator import EvaluationType, evaluate_simulation
+from tau2.evaluator.evaluator_action import ActionEvaluator
 from tau2.user.base import OUT_OF_SCOPE, STOP, TRANSFER
 from tau2.utils.utils import get_now
 
@@ -49,6 +50,7 @@ TERMINATION_REASONS = {
 _USER_TOKENS = ((STOP, "user_stop"), (TRANSFER, "user_transfer"), (OUT_OF_SCOPE, "user_out_of_scope"))
 COUNTERS = ("turns", "tool_calls", "invalid_actions", "tool_errors", "user_tool_calls", "user_tool_errors")
 USER_COUNTERS = tuple(f"user_{k}" for k in USAGE_KEYS)  # the simulator's ``usage``, in every info beside COUNTERS
+REWARD_SHAPINGS = ("none", "actions")
 
 
 class Tau2Env(gym.Env):
@@ -63,21 +65,33 @@ class Tau2Env(gym.Env):
         tool_timeout_s: time limit of a tool call that has to run isolated (see ``envs.tool_exec``).
         max_user_tool_calls: user tool calls per user turn (telecom); a reply that would go past it is not run,
             its text (or "...") goes to the agent, and it counts as one ``user_tool_errors``.
+        reward_shaping: ``"none"``: the reward is tau2's (1 or 0). ``"actions"``: an episode tau2 scores 0 gets
+            partial credit, ``action_credit`` times the fraction of the task's gold actions it matched by name and
+            arguments (tau2's own action check, also for an episode cut at ``max_turns``); a pass stays 1.
+        action_credit: the most an episode tau2 scores 0 can earn under ``reward_shaping="actions"``; below 1, so a
+            pass always outranks every failure.
 
     Observations, actions and ``info`` follow the "Environment protocol" of the design doc: counters
     ``turns``, ``tool_calls``, ``invalid_actions``, ``tool_errors``, ``user_tool_calls``, ``user_tool_errors`` and
     the user simulator's ``user_calls``, ``user_prompt_tokens``, ``user_completion_tokens`` (what an LLM user costs)
     in every ``info``; on the final step ``termination_reason`` (a key of ``TERMINATION_REASONS``) and
-    ``reward_info`` (tau2's ``RewardInfo``). The agent sees the user's text only, never its tool calls or
+    ``reward_info`` (tau2's ``RewardInfo``), ``task_reward`` (tau2's own reward, whatever the shaping) and
+    ``gold_actions_matched`` / ``gold_actions`` (tau2's action check). The agent sees the user's text only, never its tool calls or
     their results, as in tau2.
     """
 
     metadata = {"render_modes": []}
 
     def __init__(self, domain: str = "retail", split: str = "train", user: str | UserSimulator = "scripted",
-                 max_turns: int = 40, tool_timeout_s: float = 2.0, max_user_tool_calls: int = 10, **user_kwargs: Any):
+                 max_turns: int = 40, tool_timeout_s: float = 2.0, max_user_tool_calls: int = 10,
+                 reward_shaping: str = "none", action_credit: float = 0.5, **user_kwargs: Any):
         if max_turns < 1:
             raise ValueError(f"max_turns must be >= 1, got {max_turns}")
+        if reward_shaping not in REWARD_SHAPINGS:
+            raise ValueError(f"reward_shaping must be one of {REWARD_SHAPINGS}, got {reward_shaping!r}")
+        if not 0.0 <= action_credit < 1.0:
+            raise ValueError(f"action_credit must be in [0, 1) so that a pass outranks any failure, got {action_credit}")
+        self.reward_shaping, self.action_credit = reward_shaping, float(action_credit)
         if max_user_tool_calls < 0:
             raise ValueError(f"max_user_tool_calls must be >= 0, got {max_user_tool_calls}")
         self.domain, self.split, self.max_turns, self.tool_timeout_s = domain, split, max_turns, tool_timeout_s
@@ -268,11 +282,25 @@ class Tau2Env(gym.Env):
             messages=self._trajectory,
         )
         reward_info = self._grade(self.simulation)
-        info = self._info()
-        info["termination_reason"] = reason
-        info["reward_info"] = reward_info
+        matched, gold = self._gold_actions_matched()
+        tau2_reward = float(reward_info["reward"])
+        info = {**self._info(), "termination_reason": reason, "reward_info": reward_info, "task_reward": tau2_reward,
+                "gold_actions_matched": matched, "gold_actions": gold}
+        reward = tau2_reward
+        if self.reward_shaping == "actions" and tau2_reward < 1.0:
+            reward = self.action_credit * matched / gold if gold else 0.0
         truncated = reason == "max_turns"
-        return observation, float(reward_info["reward"]), not truncated, truncated, info
+        return observation, reward, not truncated, truncated, info
+
+    def _gold_actions_matched(self) -> tuple[int, int]:
+        """How many of the task's gold actions the trajectory made (tau2's ``ActionEvaluator`` check: name and
+        compared arguments), out of how many. Run on every ending, since tau2's grade skips it past max steps."""
+        criteria = self.task.evaluation_criteria
+        gold = list(criteria.actions or []) if criteria is not None else []
+        if not gold:
+            return 0, 0
+        checks = ActionEvaluator.evaluate_actions(self._trajectory, gold)
+        return sum(bool(c.action_match) for c in checks), len(gold)
 
     def _grade(self, simulation: SimulationRun) -> dict:
         """tau2's programmatic grade of the episode; a trajectory tau2 cannot replay scores 0 with the reason."""

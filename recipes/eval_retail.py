@@ -116,7 +116,7 @@ def results(a: EvalArguments, path: str, attn: str, episodes: list[dict], logged
             faults[task_id].append(e["termination_reason"])
             first_fault = first_fault or f"{e['termination_reason']}: {e.get('error')}"
         else:
-            per_task[task_id].append(float(e["reward"]))
+            per_task[task_id].append(float(e.get("task_reward", e["reward"])))  # tau2's grade, never a shaped one
     if not per_task:
         raise ru.RecipeError(f"no episode ran to an end: {sum(map(len, faults.values()))} ended by an infrastructure "
                              f"fault (first: {first_fault or 'no evaluation episode'}); there is no score to report")

@@ -198,15 +198,42 @@ def summarize(trainer, model_path: str, attn: str, seconds: float, interrupted: 
         "steps": trainer.state.global_step,
         "train_seconds": round(seconds, 1),
         "interrupted": interrupted,
-        "train_reward": series("episode/reward_mean"),
+        "train_reward": series("episode/task_reward_mean"),
         "trajectory_reward_proxy": series("traces/trajectory_reward_proxy"),
         "val_reward_mean@1": series("eval_traces/val_reward_mean@1"),
+        "evaluations": [{"step": step, **mean_and_se(rewards)} for step, rewards in sorted(trainer.evaluations.items())],
         "eval_success_rate": series("eval_episode/success_rate"),
         "failed_ratio": series("episode/failed_ratio"),
         "user_prompt_tokens_per_episode": series("user/prompt_tokens_mean"),
         "user_completion_tokens_per_episode": series("user/completion_tokens_mean"),
         "output_dir": trainer.args.output_dir,
     }
+
+
+def mean_and_se(rewards: list[float]) -> dict:
+    from trainer.metrics import standard_error
+
+    n = len(rewards)
+    return {"episodes": n, "mean": sum(rewards) / n if n else None, "se": standard_error(rewards) if n > 1 else None}
+
+
+def evaluation_change(evaluations: list[dict]) -> str:
+    """First -> last evaluation of the task reward, each with its standard error, and how many standard errors
+    of the difference the change is (the two evaluations are independent samples)."""
+    if not evaluations or evaluations[0]["mean"] is None:
+        return "n/a"
+
+    def one(e):
+        se = "" if e["se"] is None else f" ± {e['se']:.3f}"
+        return f"{e['mean']:.3f}{se} (step {e['step']}, {e['episodes']} episodes)"
+
+    first, last = evaluations[0], evaluations[-1]
+    if len(evaluations) < 2 or last["mean"] is None:
+        return one(first)
+    change = last["mean"] - first["mean"]
+    se = (first["se"] ** 2 + last["se"] ** 2) ** 0.5 if first["se"] is not None and last["se"] is not None else None
+    ratio = f" = {change / se:+.1f} SE" if se else ""
+    return f"{one(first)} -> {one(last)}, {change:+.3f}{ratio}"
 
 
 def user_tokens(summary: dict) -> str:
@@ -233,7 +260,7 @@ def print_summary(summary: dict) -> None:
         ("attn_implementation", summary["attn_implementation"]),
         ("steps", summary["steps"]),
         ("train time", f"{summary['train_seconds']} s"),
-        ("eval reward mean, first -> last", before_after("val_reward_mean@1")),
+        ("eval reward (tau2) ± SE, first -> last", evaluation_change(summary["evaluations"])),
         ("eval success rate, first -> last", before_after("eval_success_rate")),
         ("train reward, first -> last batch", before_after("train_reward")),
         ("trajectory reward proxy", last("trajectory_reward_proxy")),

@@ -216,7 +216,8 @@ def _curve(run: Path) -> list[tuple[int, float]]:
     if not (run / "metrics.jsonl").exists():  # a control that was not run (control_runs false)
         return []
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    return [(r["step"], r["episode/reward_mean"]) for r in rows if "episode/reward_mean" in r]
+    key = "episode/task_reward_mean"  # tau2's reward; runs from before it was logged have the plain reward only
+    return [(r["step"], r.get(key, r.get("episode/reward_mean"))) for r in rows if "episode/reward_mean" in r]
 
 
 def _pass(path: Path) -> dict:

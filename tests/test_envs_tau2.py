@@ -479,3 +479,47 @@ def test_user_simulator_failure_raises_and_ends_the_episode():
 def test_make_user_rejects_unknown_kind():
     with pytest.raises(ValueError, match="'robot'"):
         make_user("robot")
+
+
+# ------------------------------------------------------------------------------------------ reward shaping
+
+
+def _wrong_write(task_id="5"):
+    """The oracle's actions for task 5 with its one write sent to the wrong payment method: tau2 scores 0."""
+    actions = _oracle_actions(domain_data("retail").tasks[task_id])
+    write = next(a for a in actions if a.get("tool_calls") and a["tool_calls"][0]["function"]["name"].startswith("return"))
+    args = json.loads(write["tool_calls"][0]["function"]["arguments"])
+    write["tool_calls"][0]["function"]["arguments"] = json.dumps({**args, "payment_method_id": "credit_card_0000000"})
+    return actions
+
+
+def test_action_shaping_credits_matched_gold_actions_and_reports_tau2s_reward():
+    shaped = envs.Tau2Env(domain="retail", split="base", max_turns=60, reward_shaping="actions", action_credit=0.5)
+    gold = domain_data("retail").tasks["5"].evaluation_criteria.actions
+    _, reward, terminated, _, info = _run(shaped, "5", iter(_wrong_write()))
+    # Every gold action but the mis-paid return matched, by tau2's own check; tau2's reward stays 0 beside it.
+    assert terminated and info["task_reward"] == 0.0 and info["reward_info"]["reward"] == 0.0
+    assert (info["gold_actions_matched"], info["gold_actions"]) == (len(gold) - 1, len(gold))
+    assert reward == pytest.approx(0.5 * (len(gold) - 1) / len(gold)) and 0.0 < reward < 0.5
+    _, reward, _, _, info = _run(shaped, "5", iter(_oracle_actions(domain_data("retail").tasks["5"])))
+    assert (reward, info["task_reward"], info["gold_actions_matched"]) == (1.0, 1.0, len(gold))  # a pass stays 1
+    plain = envs.Tau2Env(domain="retail", split="base", max_turns=60)
+    _, reward, _, _, info = _run(plain, "5", iter(_wrong_write()))
+    assert (reward, info["task_reward"]) == (0.0, 0.0)  # no shaping unless asked for
+
+
+def test_action_shaping_credits_an_episode_cut_at_max_turns():
+    # tau2's own grade skips its action check past max steps; the shaping runs it anyway.
+    env = envs.Tau2Env(domain="retail", split="base", max_turns=3, reward_shaping="actions")
+    actions = _oracle_actions(domain_data("retail").tasks["5"])
+    _, reward, terminated, truncated, info = _run(env, "5", iter(actions))
+    assert truncated and not terminated and info["task_reward"] == 0.0
+    assert info["gold_actions_matched"] >= 1 and reward == pytest.approx(0.5 * info["gold_actions_matched"]
+                                                                         / info["gold_actions"])
+
+
+@pytest.mark.parametrize("kwargs, fragment", [({"reward_shaping": "partial"}, "reward_shaping"),
+                                               ({"action_credit": 1.0}, "action_credit")])
+def test_bad_shaping_settings_are_refused(kwargs, fragment):
+    with pytest.raises(ValueError, match=fragment):
+        envs.Tau2Env(domain="retail", **kwargs)

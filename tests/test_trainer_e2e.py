@@ -222,3 +222,44 @@ def test_retail_env_with_scripted_user(tiny_checkpoint, tmp_path):
         assert tok.decode(between).count("<|im_start|>") >= 2
     records = [json.loads(line) for line in (tmp_path / EPISODES_FILE).read_text().splitlines()]
     assert len(records) == 2 and all(r["row"]["task_id"] == tasks[0]["task_id"] for r in records)
+
+
+class CoinEnv(gym.Env):
+    """One turn a task: task "coin" scores 0 or 1 at random (from the env's seeded RNG), task "flat" always 0."""
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.task = (options or {})["task_id"]
+        return [{"role": "system", "content": "Answer."}, {"role": "user", "content": "Say hi."}], {}
+
+    def step(self, action):
+        reward = float(self.np_random.integers(2)) if self.task == "coin" else 0.0
+        return [], reward, True, False, {}
+
+
+def test_dynamic_sampling_trains_on_groups_with_signal(tiny_checkpoint, tmp_path):
+    model, tok = load(tiny_checkpoint)
+    logs = Logs()
+    args = config(tmp_path, dynamic_sampling=True, max_resample_rounds=2, log_episodes_steps=1, max_steps=3)
+    tasks = Dataset.from_list([{"task_id": "flat"}, {"task_id": "coin"}])
+    trainer = MultiTurnGRPOTrainer(model, args, env_factory=CoinEnv, train_dataset=tasks, processing_class=tok,
+                                   callbacks=[logs])
+    trainer.train()
+    train = [entry for entry in logs.logs if "loss" in entry]
+    # Every batch holds one group of each task (2 tasks x 2 rollouts), so the "flat" group is always flat.
+    assert all(entry["sampling/flat_groups_first"] >= 0.5 for entry in train)
+    assert all(entry["sampling/resampled_episodes"] >= 2 for entry in train)
+    records = [json.loads(line) for line in (tmp_path / EPISODES_FILE).read_text().splitlines()]
+    # The episodes written (and trained on) are the refilled batch: more coin rollouts than the sampler's one group.
+    coin = sum(r["row"]["task_id"] == "coin" for r in records)
+    assert len(records) == 3 * 4 and coin > 3 * 2
+    left = [entry["sampling/flat_groups_left"] for entry in train]
+    assert all(0.0 <= f <= 1.0 for f in left) and min(left) < 0.5
+
+
+def test_dynamic_sampling_needs_a_map_style_dataset(tiny_checkpoint, tmp_path):
+    model, tok = load(tiny_checkpoint)
+    stream = Dataset.from_list([{"task_id": "coin"}]).to_iterable_dataset()
+    with pytest.raises(ValueError, match="map-style"):
+        MultiTurnGRPOTrainer(model, config(tmp_path, dynamic_sampling=True), env_factory=CoinEnv,
+                             train_dataset=stream, processing_class=tok)

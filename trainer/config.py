@@ -161,6 +161,18 @@ class MultiTurnGRPOConfig(GRPOConfig):
             "into trees of fewer episodes; an episode longer than the budget gets a row of its own."
         },
     )
+    dynamic_sampling: bool = field(
+        default=False,
+        metadata={
+            "help": "DAPO's dynamic sampling (trainer/sampling.py): a training group whose rewards are all equal (no "
+            "advantage) is rolled out again on another train task, drawn by how often that task's groups had mixed "
+            "outcomes, up to `max_resample_rounds` times; a group still flat then gets no loss tokens."
+        },
+    )
+    max_resample_rounds: int = field(
+        default=2,
+        metadata={"help": "With dynamic_sampling: extra rollout rounds per training batch, at most."},
+    )
     success_threshold: float = field(
         default=1.0,
         metadata={"help": "An episode whose reward is at least this counts as a success (tau2 pass: 1.0)."},
@@ -232,6 +244,8 @@ class MultiTurnGRPOConfig(GRPOConfig):
             raise ValueError(f"action_format must be one of {ACTION_FORMATS}, got {self.action_format!r}")
         if self.max_packed_tokens is not None and self.max_packed_tokens < 1:
             raise ValueError(f"max_packed_tokens must be >= 1 or None, got {self.max_packed_tokens}")
+        if self.max_resample_rounds < 0:
+            raise ValueError(f"max_resample_rounds must be >= 0, got {self.max_resample_rounds}")
         if self.log_episodes_steps < 0 or self.reward_window < 1:
             raise ValueError("log_episodes_steps must be >= 0 and reward_window >= 1")
         if self.remove_unused_columns:
@@ -249,6 +263,11 @@ class MultiTurnGRPOConfig(GRPOConfig):
         if self.bf16 is None:
             self.bf16 = not self.fp16 and not self.use_cpu and torch.cuda.is_available()
         super().__post_init__()
+        local = self.per_device_train_batch_size * self.steps_per_generation
+        if self.dynamic_sampling and local % self.num_generations:
+            raise ValueError(f"dynamic_sampling refills whole groups on each process: per_device_train_batch_size x "
+                             f"steps_per_generation ({local}) must be a multiple of num_generations "
+                             f"({self.num_generations})")
 
     def _refuse_replaced_grpo_settings(self) -> None:
         """One ValueError naming every REFUSED_GRPO_FIELDS field set here, so a run never silently ignores one."""

@@ -87,6 +87,13 @@ class Episode:
             # TRL scores `completion_ids`; an episode that failed before sampling still needs one (masked) token.
             self.add_context(self.prompt_ids[-1:] or [0])
 
+    @property
+    def task_reward(self) -> float:
+        """The task's own grade: the env's `info["task_reward"]` when it shapes the reward it returns, else the reward.
+        Success rates, evaluation rewards and claims use it; the (possibly shaped) `reward` feeds the advantages."""
+        value = self.info.get("task_reward") if self.reason == COMPLETE or self.reason == "env_truncated" else None
+        return float(value) if isinstance(value, int | float) and math.isfinite(value) else self.reward
+
     def counter(self, name: str, default: float = 0.0) -> float:
         """A counter from the env's last info (tool_calls, invalid_actions, ...), else `default`."""
         value = self.info.get(name, default)

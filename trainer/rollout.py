@@ -153,7 +153,8 @@ class RolloutWorker:
 
     def _sample_turn(self, live: list[Episode], n: int, episodes: list[Episode]) -> list[dict | None]:
         """One generate call for `live` padded to `n` prompts; returns each episode's action (None if it ended)."""
-        filler = min((e.prompt_ids for e in episodes), key=len)
+        # A process with no episode of its own (e.g. a dynamic-sampling round it has nothing to redo) still joins.
+        filler = min((e.prompt_ids for e in episodes), key=len, default=self.renderer.end_of_turn_ids[:1])
         prompts = [e.token_ids for e in live] + [filler] * (n - len(live))
         self.generate_calls += 1
         self.padded_prompts += n - len(live)

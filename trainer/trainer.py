@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium
+import torch
 from datasets import Dataset, IterableDataset
 from transformers import PrinterCallback, ProgressCallback
 from trl import GRPOTrainer
@@ -33,6 +34,7 @@ from trainer.metrics import EpisodeMetrics, step_line
 from trainer.packing import UpdatePacker
 from trainer.rendering import ChatRenderer
 from trainer.rollout import RolloutWorker
+from trainer.sampling import DynamicSampler
 
 EPISODES_FILE = "episodes.jsonl"
 
@@ -141,21 +143,36 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
                                             first_env=first_env)
         self.update_packer = UpdatePacker(args.max_packed_tokens, args.share_prefixes) if args.pack_updates else None
         adapter.silence_unscored_warning()  # the rollout worker logs one line per failed episode instead
+        self.dynamic_sampler = None
+        if args.dynamic_sampling:
+            if not isinstance(train_dataset, Dataset):
+                raise ValueError("dynamic_sampling draws replacement tasks from the train dataset: it needs a "
+                                 f"map-style datasets.Dataset, got {type(train_dataset).__name__}")
+            rank = self.accelerator.process_index
+            self.dynamic_sampler = DynamicSampler(train_dataset, args.num_generations, args.max_resample_rounds,
+                                                  seed=args.seed * 1_000_003 + rank, any_process=self._any_process)
         self.episode_metrics = EpisodeMetrics(self.accelerator, args.success_threshold, args.reward_window)
+        self.evaluations: dict[int, list[float]] = {}  # eval step -> task reward of every scored episode
         self.episodes_path = Path(args.output_dir) / EPISODES_FILE
         self.last_episodes: list[Episode] = []
         self._rollout_seconds = 0.0
 
     def _rollout(self, prompts: list, trainer: GRPOTrainer) -> dict[str, Any]:
         """TRL's `rollout_func`: run the batch's episodes and hand TRL their tokens, masks and rewards."""
-        start = time.perf_counter()
-        episodes = self.rollout_worker.run(adapter.current_rows(self))
+        start, rows = time.perf_counter(), adapter.current_rows(self)
+        episodes, flat = self.rollout_worker.run(rows), set()
+        if self.dynamic_sampler is not None and adapter.mode(self) == "train":
+            rows, episodes, flat_left, stats = self.dynamic_sampler.refill(rows, episodes, self.rollout_worker.run,
+                                                                           self.state.global_step)
+            flat = set(flat_left)
+            for name, value in stats.items():
+                adapter.log_metric(self, name, value, "train")
         seconds = time.perf_counter() - start
         self._rollout_seconds += seconds
         self.last_episodes = episodes
         self._log_episodes(episodes, seconds)
         masked = self.args.mask_truncated_episodes
-        no_loss = [e.failed or (masked and e.truncated) for e in episodes]
+        no_loss = [e.failed or (masked and e.truncated) or i in flat for i, e in enumerate(episodes)]
         return adapter.rollout_output(
             prompt_ids=[e.prompt_ids for e in episodes],
             completion_ids=[e.completion_ids for e in episodes],
@@ -173,6 +190,8 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
         for name, value in metrics.items():
             adapter.log_metric(self, name, value, mode)
         adapter.log_metric(self, "time/rollout_s", rollout_seconds, mode)
+        if mode == "eval":
+            self.evaluations.setdefault(self.state.global_step, []).extend(self.episode_metrics.last_task_rewards)
         step, every = self.state.global_step, self.args.log_episodes_steps
         all_failed = mode == "train" and metrics["episode/failed_ratio"] == 1.0  # gathered: every process agrees
         if all_failed or (every and step % every == 0):
@@ -182,6 +201,11 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
             raise AllEpisodesFailed(f"every episode of the training batch of step {step + 1} ended by an infrastructure "
                                     f"fault, so there is nothing to train on (first: {first}); episodes in "
                                     f"{self.episodes_path}")
+
+    def _any_process(self, flag: bool) -> bool:
+        if self.accelerator.num_processes == 1:
+            return flag
+        return bool(self.accelerator.gather(torch.tensor([int(flag)], device=self.accelerator.device)).max().item())
 
     def training_step(self, model, inputs, num_items_in_batch=None):
         """Times the update: the step's wall time minus the rollout that `_prepare_inputs` ran inside it."""

@@ -1,0 +1,106 @@
+"""Dynamic sampling (DAPO): training groups whose rewards are all equal carry no advantage, so they are rolled out
+again on other tasks, drawn where outcomes have been mixed, until the batch has signal or the budget is spent.
+
+TRL's `GRPOWithReplayBufferTrainer` answers the same problem by refilling flat groups with earlier high-reward groups;
+that replays stale, off-policy episodes whose old logprobs TRL would have to trust, and it lives in `trl.experimental`.
+Rolling out again keeps every group on-policy. This module decides which groups to redo and on which task; the
+rollout worker runs them. It does not touch TRL.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from trainer.episode import Episode
+
+
+def task_key(row: dict[str, Any]) -> str:
+    """What identifies a row's task: its `task_id`, else the whole row."""
+    task_id = row.get("task_id")
+    return str(task_id) if task_id is not None else json.dumps(row, sort_keys=True, default=str)
+
+
+def is_flat(group: Sequence[Episode]) -> bool:
+    """No advantage to learn from: fewer than two scored episodes, or all their rewards equal."""
+    rewards = [e.reward for e in group if not e.failed]
+    return len(rewards) < 2 or max(rewards) - min(rewards) < 1e-9
+
+
+class DynamicSampler:
+    """Refills flat groups of a training batch. Groups are the consecutive `group_size` rows TRL's sampler yields
+    (one task each), so they must not span processes: the process's batch is a whole number of groups.
+
+    Replacement tasks come from `rows` (the train dataset), drawn with weight (mixed + 1) / (groups + 2): the share
+    of that task's groups in this run that had signal, with a uniform prior, so a task the policy always or never
+    solves is drawn less and less (a curriculum that follows the policy instead of the warm start).
+
+    `any_process(flag)` is True when `flag` is True on any process: every process runs the same number of refill
+    rounds (possibly with no episode of its own), since generation and forwards may be collective.
+    """
+
+    def __init__(self, rows: Sequence[dict[str, Any]], group_size: int, max_rounds: int, seed: int,
+                 any_process: Callable[[bool], bool] = bool):
+        if group_size < 2:
+            raise ValueError(f"dynamic sampling needs groups of at least 2 rollouts, got num_generations={group_size}")
+        self.rows, self.group_size, self.max_rounds, self.seed = [dict(r) for r in rows], group_size, max_rounds, seed
+        self.any_process = any_process
+        self.groups: dict[str, int] = defaultdict(int)
+        self.mixed: dict[str, int] = defaultdict(int)
+
+    def weights(self) -> np.ndarray:
+        keys = [task_key(r) for r in self.rows]
+        w = np.array([(self.mixed[k] + 1) / (self.groups[k] + 2) for k in keys], dtype=np.float64)
+        return w / w.sum()
+
+    def split(self, rows: Sequence[dict], episodes: list[Episode]) -> list[range]:
+        if len(episodes) % self.group_size:
+            raise ValueError(f"dynamic sampling: this process's batch has {len(episodes)} rollouts, not a whole number "
+                             f"of groups of num_generations={self.group_size}; make per_device_train_batch_size x "
+                             "steps_per_generation a multiple of num_generations")
+        spans = [range(i, i + self.group_size) for i in range(0, len(episodes), self.group_size)]
+        for span in spans:
+            if len({task_key(rows[i]) for i in span}) != 1:
+                raise ValueError(f"dynamic sampling: rows {span.start}-{span.stop - 1} are not one task's group")
+        return spans
+
+    def observe(self, rows: Sequence[dict], episodes: list[Episode], spans: list[range]) -> list[range]:
+        """Count each group's outcome for the task weights; return the flat ones."""
+        flat = []
+        for span in spans:
+            key, group_flat = task_key(rows[span.start]), is_flat([episodes[i] for i in span])
+            self.groups[key] += 1
+            self.mixed[key] += int(not group_flat)
+            if group_flat:
+                flat.append(span)
+        return flat
+
+    def refill(self, rows: list[dict], episodes: list[Episode], run: Callable[[list[dict]], list[Episode]],
+               step: int) -> tuple[list[dict], list[Episode], list[int], dict[str, float]]:
+        """Roll out flat groups again on drawn tasks, up to `max_rounds` times. Returns the batch's rows and
+        episodes (flat groups replaced in place), the rows of the groups still flat (for the caller to give no
+        loss, as DAPO drops them) and the counts to log."""
+        rows, episodes = list(rows), list(episodes)
+        spans = self.split(rows, episodes)
+        flat = self.observe(rows, episodes, spans)
+        first, redone = len(flat), 0
+        for round_ in range(self.max_rounds):
+            if not self.any_process(bool(flat)):
+                break
+            rng = np.random.default_rng([self.seed, step, round_])
+            drawn = [self.rows[int(i)] for i in rng.choice(len(self.rows), size=len(flat), p=self.weights())]
+            batch = [dict(row) for row in drawn for _ in range(self.group_size)]
+            fresh = run(batch)
+            redone += len(fresh)
+            for j, span in enumerate(flat):
+                for k, i in enumerate(span):
+                    rows[i], episodes[i] = batch[j * self.group_size + k], fresh[j * self.group_size + k]
+            flat = self.observe(rows, episodes, flat)
+        n = max(len(spans), 1)
+        stats = {"sampling/flat_groups_first": first / n, "sampling/flat_groups_left": len(flat) / n,
+                 "sampling/resampled_episodes": float(redone)}
+        return rows, episodes, [i for span in flat for i in span], stats
