@@ -37,7 +37,8 @@ def _fast_config() -> str:
 FAST = ["--config", _fast_config(), "--num_generations_eval", "1", "--domain", "mock", "--train_split", "base", "--eval_split", "base", "--num_eval_tasks", "1",
         "--env_id", "SinkFlex/Tau2Mock-v0", "--num_generations", "2", "--per_device_train_batch_size", "2",
         "--per_device_eval_batch_size", "1", "--max_new_tokens_per_turn", "8", "--max_turns", "2",
-        "--max_steps", "1", "--num_iterations", "1", "--eval_steps", "1", "--save_steps", "1", "--disable_tqdm", "true"]
+        "--max_steps", "1", "--num_iterations", "1", "--eval_steps", "1", "--save_steps", "1", "--disable_tqdm", "true",
+        "--dynamic_sampling", "false"]  # mock groups are mostly flat: refills would triple the rollouts (tested apart)
 
 
 def run(argv, callbacks=()):
@@ -218,8 +219,10 @@ def test_swapped_checkpoint_with_lora_trains(arch, tiny_checkpoint, tmp_path):
     assert (out / "adapter_config.json").exists()
 
 
-def test_default_config_budgets_fit_the_expert_episodes_of_its_tasks(tiny_checkpoint):
-    """The default job's turn and token budgets leave room for a perfect agent on every task it trains on."""
+@pytest.mark.parametrize("config", ["tiny_cpu.yaml", "confirm_tiny_cpu.yaml"])
+def test_default_config_budgets_fit_the_expert_episodes_of_its_tasks(config, tiny_checkpoint):
+    """The default job's (and its confirmation's) turn and token budgets leave room for a perfect agent on every
+    task it trains on."""
     from functools import partial
 
     from envs import OracleAgent
@@ -227,7 +230,8 @@ def test_default_config_budgets_fit_the_expert_episodes_of_its_tasks(tiny_checkp
     from trainer.expert import record_expert_episodes
     from trainer.rendering import ChatRenderer
 
-    script, args, _ = grpo_retail.parse_args(["--output_dir", "unused"])
+    script, args, _ = grpo_retail.parse_args(["--config", str(ROOT / "recipes/configs" / config), "--output_dir",
+                                              "unused"])
     assert script.task_ids and set(script.eval_task_ids) == set(script.task_ids)
     assert set(script.task_ids) <= set(split_ids("retail", "train"))  # never trains on held-out tasks
     tokenizer, eos = ru.load_tokenizer(str(tiny_checkpoint()))

@@ -447,7 +447,7 @@ def _grpo_argv(path, out):
             "--train_split", "base", "--eval_split", "base", "--num_train_tasks", "1", "--num_eval_tasks", "1",
             "--num_generations", "2", "--per_device_train_batch_size", "2", "--num_generations_eval", "1",
             "--per_device_eval_batch_size", "1", "--max_steps", "1", "--eval_steps", "1", "--save_steps", "1",
-            "--eval_on_start", "false", "--disable_tqdm", "true"]
+            "--eval_on_start", "false", "--disable_tqdm", "true", "--dynamic_sampling", "false"]
 
 
 @pytest.mark.slow  # 26-44 s each; the default run has test_swap_in.py's 2-layer SmolLM2 through both recipes

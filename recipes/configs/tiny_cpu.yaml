@@ -18,6 +18,8 @@ max_turns: 8                        # expert episodes of these tasks take 4-6 ag
 max_new_tokens_per_turn: 160        # their longest expert turn is 132 tokens
 max_episode_tokens: 10240           # their expert episodes are 7.7K-9.0K tokens
 mask_truncated_episodes: true       # episodes cut by a budget (mostly garbage) carry no loss, only their reward 0
+dynamic_sampling: true              # a group whose 8 rewards are all equal is rolled out again on another task,
+max_resample_rounds: 2              # up to twice (tasks drawn by how often their groups had signal)
 
 output_dir: outputs/grpo-retail-tiny
 use_cpu: true
@@ -32,8 +34,8 @@ lr_scheduler_type: constant
 per_device_train_batch_size: 16     # 2 tasks x 8 rollouts per round
 gradient_accumulation_steps: 1
 num_generations: 8
-per_device_eval_batch_size: 16
-num_generations_eval: 4
+per_device_eval_batch_size: 96     # one evaluation = 4 tasks x 24 sampled episodes (SE ~0.05 at p ~0.5), so a rise
+num_generations_eval: 24            # of +0.16 is ~2.2 standard errors of the before -> after difference
 beta: 0.0
 temperature: 1.0
 logging_steps: 1
