@@ -43,6 +43,11 @@ class WarmStartArguments:
     max_episode_tokens: int = field(default=32768, metadata={"help": "Token budget of an expert episode."})
     base_size: str = field(default="tiny", metadata={
         "help": "Random-init SinkMoe size (`modeling_sinkmoe.tiny.SIZES`) built when model_name_or_path is null."})
+    pack_episodes: bool = field(default=False, metadata={
+        "help": "Train on packed, prefix-shared rows (trainer.PackedSFTTrainer: the GRPO update's forward, so the "
+                "policy prompt every episode of a batch starts with is computed once); the same loss as unpacked."})
+    max_packed_tokens: int | None = field(default=None, metadata={
+        "help": "With pack_episodes: token budget of one packed row (None: the largest prefix tree)."})
     overwrite_output_dir: bool = field(default=False, metadata={"help": "Delete a previous run in output_dir first."})
 
 
@@ -94,6 +99,7 @@ def build(argv: list[str] | None = None):
     from trl import SFTTrainer, get_peft_config
 
     from modeling_sinkmoe.tiny import SIZES
+    from trainer import PackedSFTTrainer
 
     script, args, model_args = parse_args(argv)
     attn = ru.check_attn_implementation(model_args.attn_implementation)
@@ -112,8 +118,10 @@ def build(argv: list[str] | None = None):
     model, tokenizer, _ = ru.load_model(model_path, attn, model_args.dtype)
     print(f"SFT dataset: {len(dataset)} expert episodes, {sum(t['tokens'] for t in tasks):,} tokens, "
           f"{sum(t['agent_tokens'] for t in tasks):,} of them trained on")
-    trainer = SFTTrainer(model, args=args, train_dataset=dataset, processing_class=tokenizer,
-                         peft_config=get_peft_config(model_args))
+    packing = {"max_packed_tokens": script.max_packed_tokens} if script.pack_episodes else {}
+    trainer = (PackedSFTTrainer if script.pack_episodes else SFTTrainer)(
+        model, args=args, train_dataset=dataset, processing_class=tokenizer, peft_config=get_peft_config(model_args),
+        **packing)
     return trainer, {"model": model_path, "attn_implementation": attn, "tasks": tasks, "output_dir": args.output_dir}
 
 

@@ -14,6 +14,8 @@ The trainer plugs into GRPOTrainer through its public (experimental) `rollout_fu
   `trl.models.utils.unwrap_model_for_generation`, entered as `_generate_single_turn` enters them;
 - the batch keys `_compute_loss` reads: `prompt_ids`/`prompt_mask` (left-padded), `completion_ids`/
   `completion_mask` (right-padded), `tool_mask`, `advantages`, `old_per_token_logps`, `ref_per_token_logps`;
+- for packed SFT (`SFTHooks`): `SFTTrainer.compute_loss` (overridden), `.aux_loss_enabled`,
+  `.router_aux_loss_coef`, `._total_train_tokens` and the fused LM head SFTTrainer patches onto its model;
 - for packed updates (`trainer/packing.py`): `GRPOTrainer._get_per_token_logps_and_entropies(model, input_ids,
   attention_mask, logits_to_keep, batch_size, compute_entropy, compute_aux_loss, **multimodal)`, overridden (the
   policy, old and reference passes all go through it), and the fused LM head TRL patches onto the policy and the
@@ -62,6 +64,42 @@ class GRPOHooks:
         return super()._get_per_token_logps_and_entropies(
             model, input_ids, attention_mask, logits_to_keep, batch_size=batch_size, compute_entropy=compute_entropy,
             compute_aux_loss=compute_aux_loss, **multimodal)
+
+
+class SFTHooks:
+    """Mixin placed before `trl.SFTTrainer` in the MRO: its training loss computed on packed rows
+    (`trainer/packing.py`, the GRPO update's forward: episodes that share a prefix compute it once) when
+    `self.update_packer` is set. The loss is TRL's own, token for token: minus the log-probs of the label tokens,
+    summed and divided by `num_items_in_batch`, plus the weighted MoE load-balancing loss. Evaluation, a batch the
+    packer declines and everything else stay TRL's padded forward.
+
+    Private SFTTrainer names used: `aux_loss_enabled`, `router_aux_loss_coef`, `_metrics`, `_total_train_tokens`.
+    """
+
+    def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
+        packer = getattr(self, "update_packer", None)
+        if packer is None or return_outputs or not model.training or inputs.get("attention_mask") is None:
+            return super().compute_loss(model, inputs, return_outputs=return_outputs,
+                                        num_items_in_batch=num_items_in_batch)
+        input_ids, labels = inputs["input_ids"], inputs["labels"]
+        forward = PackedForward(self, model, entropy=False, router_logits=self.aux_loss_enabled)
+        out = packer.logps(forward, input_ids, inputs["attention_mask"], input_ids.shape[1])
+        if out is None:
+            return super().compute_loss(model, inputs, return_outputs=False, num_items_in_batch=num_items_in_batch)
+        logps, _, aux = out  # logps[b, c]: token c given the tokens before it (0 where nothing scores it)
+        targets = labels != -100
+        targets[:, 0] = False  # as TRL's shifted labels: a row's first column is never a next-token target
+        num_tokens = targets.sum() if num_items_in_batch is None else num_items_in_batch
+        loss = -(logps * targets).sum() / torch.as_tensor(num_tokens).clamp(min=1)
+        if self.args.average_tokens_across_devices and num_items_in_batch is not None:
+            loss = loss * self.accelerator.num_processes  # DDP averages gradients; num_items counts every rank
+        if aux is not None:
+            steps = self.current_gradient_accumulation_steps if num_items_in_batch is not None else 1
+            loss = loss + self.router_aux_loss_coef * aux / steps
+            self._metrics["train"]["aux_loss"].append(self.accelerator.gather_for_metrics(aux.detach()).mean().item())
+        self._total_train_tokens += self.accelerator.gather_for_metrics(inputs["attention_mask"].sum()).sum().item()
+        self._metrics["train"]["num_tokens"] = [self._total_train_tokens]
+        return loss
 
 
 class PackedForward:
