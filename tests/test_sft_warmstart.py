@@ -215,3 +215,10 @@ def test_sft_records_synthesized_tasks(tiny_checkpoint, tmp_path):
                                             "--output_dir", str(tmp_path / "run")])
     assert [t["task_id"] for t in summary["tasks"]] == ru.task_set("retail", "synth-train", None, 2)["task_id"]
     assert len(trainer.train_dataset) == 2 and all(t["agent_tokens"] > 0 for t in summary["tasks"])
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "recipes" / "configs").glob("sft_*.yaml")), ids=lambda p: p.stem)
+def test_sft_config_parses(path, tmp_path):
+    script, args, model_args = sft_warmstart.parse_args(["--config", str(path), "--output_dir", str(tmp_path)])
+    assert args.max_steps > 0 and (script.task_ids or script.split)
+    assert not script.pack_episodes or args.per_device_train_batch_size > 1  # packing one episode saves nothing
