@@ -388,3 +388,17 @@ def test_synthesized_splits_train_and_evaluate(tiny_checkpoint, tmp_path):
                             "--output_dir", str(tmp_path / "eval")])
     want = ru.task_set("retail", "synth-test", None, 2, 0)["task_id"]
     assert res["split"] == "synth-test" and sorted(r["task_id"] for r in res["per_task"]) == sorted(want)
+
+
+def test_closing_table_gives_each_evaluation_its_standard_error():
+    before = [1.0] * 24 + [0.0] * 72  # 0.25 over 96 episodes
+    after = [1.0] * 48 + [0.0] * 48  # 0.50
+    evaluations = [{"step": 0, **grpo_retail.mean_and_se(before)}, {"step": 72, **grpo_retail.mean_and_se(after)}]
+    se0, se1 = (0.25 * 0.75 * 96 / 95 / 96) ** 0.5, (0.25 * 96 / 95 / 96) ** 0.5
+    assert evaluations[0]["se"] == pytest.approx(se0) and evaluations[1]["episodes"] == 96
+    line = grpo_retail.evaluation_change(evaluations)
+    ratio = 0.25 / (se0**2 + se1**2) ** 0.5
+    assert line == (f"0.250 ± {se0:.3f} (step 0, 96 episodes) -> 0.500 ± {se1:.3f} (step 72, 96 episodes), "
+                    f"+0.250 = {ratio:+.1f} SE")
+    assert grpo_retail.evaluation_change(evaluations[:1]).startswith("0.250 ± ")
+    assert grpo_retail.evaluation_change([]) == "n/a"
