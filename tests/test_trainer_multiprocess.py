@@ -60,6 +60,62 @@ def test_two_processes_with_uneven_episodes(tiny_checkpoint, tmp_path):
     assert sorted(r["process_index"] for r in records) == [0] * 2 * STEPS + [1] * 2 * STEPS  # gathered on rank 0
 
 
+def test_dynamic_sampling_rounds_are_joined_by_every_process(tiny_checkpoint, tmp_path):
+    """Rank 0's group is always flat and is rolled out again; rank 1's may have signal and has nothing to redo, yet
+    joins every round (generate calls stay equal: no hang), and training finishes."""
+    _launch("ddp", "dynamic", tiny_checkpoint(), tmp_path, timeout=300)
+    results = [json.loads((tmp_path / f"dynamic{r}.json").read_text()) for r in (0, 1)]
+    assert results[0]["generate_calls"] == results[1]["generate_calls"]
+    assert results[0]["global_step"] == results[1]["global_step"] == STEPS
+    assert results[0]["first_tasks"] == ["flat", "flat"] and results[1]["first_tasks"] == ["coin", "coin"]
+    assert all(f == 1.0 for f in results[0]["flat_first"])  # rank 0's own first draw: its flat group
+    assert results[0]["resampled"] and all(n >= 2 for n in results[0]["resampled"])
+
+
+def dynamic_main(checkpoint: str, out_dir: str) -> None:
+    import gymnasium as gym
+    from datasets import Dataset
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+
+    from trainer import MultiTurnGRPOConfig, MultiTurnGRPOTrainer
+
+    class CoinEnv(gym.Env):
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            self.task = options["task_id"]
+            return [{"role": "user", "content": "Say hi."}], {}
+
+        def step(self, action):
+            reward = float(self.np_random.integers(2)) if self.task == "coin" else 0.0
+            return [], reward, True, False, {}
+
+    args = MultiTurnGRPOConfig(
+        output_dir=out_dir, per_device_train_batch_size=G, num_generations=G, max_steps=STEPS, learning_rate=1e-3,
+        max_new_tokens_per_turn=4, max_episode_tokens=256, shuffle_dataset=False, report_to=[], use_cpu=True,
+        save_strategy="no", activation_checkpointing=False, disable_tqdm=True, logging_steps=1, log_episodes_steps=0,
+        dynamic_sampling=True, max_resample_rounds=2,
+    )
+    model = AutoModelForCausalLM.from_pretrained(checkpoint, attn_implementation="eager")
+    trainer = MultiTurnGRPOTrainer(model, args, env_factory=CoinEnv,
+                                   train_dataset=Dataset.from_dict({"task_id": ["flat", "coin"]}),
+                                   processing_class=AutoTokenizer.from_pretrained(checkpoint))
+    first, run = [], trainer.rollout_worker.run
+
+    def recorded(rows):  # the tasks of this rank's first draw, before any refill
+        if not first:
+            first.append([r["task_id"] for r in rows])
+        return run(rows)
+
+    trainer.rollout_worker.run = recorded
+    trainer.train()
+    rank, history = trainer.accelerator.process_index, trainer.state.log_history
+    result = {"generate_calls": trainer.rollout_worker.generate_calls, "global_step": trainer.state.global_step,
+              "first_tasks": first[0], "flat_first": [e["sampling/flat_groups_first"] for e in history
+                                                      if "sampling/flat_groups_first" in e],
+              "resampled": [e["sampling/resampled_episodes"] for e in history if "sampling/resampled_episodes" in e]}
+    (Path(out_dir) / f"dynamic{rank}.json").write_text(json.dumps(result))
+
+
 ROOT = Path(__file__).resolve().parents[1]
 B, SCRIPTED_STEPS, SGD_LR, TOL = 4, 2, 0.1, 1e-5  # per-process batch of the 2-process runs (1 process: 2 * B)
 LEARN_STEPS = 30
@@ -401,6 +457,8 @@ if __name__ == "__main__":
         enable_fsdp_on_cpu()
     if sys.argv[1] == SCRIPT_MARK and sys.argv[2] == "scripted":
         scripted_main(sys.argv[3], sys.argv[4], int(sys.argv[5]), int(sys.argv[6]), sys.argv[7], float(sys.argv[8]))
+    elif sys.argv[1] == SCRIPT_MARK and sys.argv[2] == "dynamic":
+        dynamic_main(sys.argv[3], sys.argv[4])
     elif sys.argv[1] == SCRIPT_MARK and sys.argv[2] == "learn":
         learn_main(sys.argv[3], sys.argv[4], int(sys.argv[5]), int(sys.argv[6]))
     else:
