@@ -105,6 +105,7 @@ def results(a: EvalArguments, path: str, attn: str, episodes: list[dict], logged
     could not be rendered: `trainer.episode.FAILURES`) measure nothing about the agent: they are counted beside the
     scores, never averaged in as zeros; when no episode ran to an end there is no score, and that is an error."""
     from trainer.episode import FAILURES
+    from trainer.metrics import standard_error
 
     per_task: dict[str, list[float]] = defaultdict(list)
     faults: dict[str, list[str]] = defaultdict(list)  # task -> termination reasons of its faulted episodes
@@ -130,7 +131,8 @@ def results(a: EvalArguments, path: str, attn: str, episodes: list[dict], logged
     return {
         "model": path, "attn_implementation": attn, "action_format": a.action_format,
         "domain": a.domain, "split": a.split, "tasks": len(per_task), "trials": k,
-        "reward_mean@1": mean("reward_mean"), **{f"pass^{j}": mean(f"pass^{j}") for j in range(1, k + 1)},
+        "reward_mean@1": mean("reward_mean"), "reward_se@1": standard_error([r for v in per_task.values() for r in v]),
+        **{f"pass^{j}": mean(f"pass^{j}") for j in range(1, k + 1)},
         "faulted_episodes": sum(map(len, faults.values())),
         "faults": dict(Counter(reason for reasons in faults.values() for reason in reasons)),
         "user_usage": _user_usage(evaluated),

@@ -59,6 +59,10 @@ class StudyArguments:
     stop_grace_s: float = field(default=600.0, metadata={
         "help": "Seconds a run past its time limit gets to finish its step and save before it is killed."})
     output_dir: str = field(default="outputs/learning-study", metadata={"help": "Where runs, evals and results go."})
+    target_rise: float = field(default=0.15, metadata={
+        "help": "Pre-registered check: the mean rise of GRPO must be at least this."})
+    control_band: float = field(default=0.05, metadata={
+        "help": "Pre-registered check: the control's mean change must stay within +/- this."})
     reuse_finished: bool = field(default=False, metadata={
         "help": "Skip runs and evaluations whose results are already in output_dir (resume an interrupted study)."})
 
@@ -212,6 +216,19 @@ def _reward(path: Path) -> float:
     return json.loads((path / "results.json").read_text())["reward_mean@1"]
 
 
+def _se(path: Path) -> float | None:
+    """The evaluation's standard error over its episodes (None for results written before it was recorded)."""
+    return json.loads((path / "results.json").read_text()).get("reward_se@1")
+
+
+def checks(study: StudyArguments, result: dict) -> dict[str, bool]:
+    """The pre-registered criteria: the mean rise, the control's band, and GRPO above its control in every seed."""
+    return {f"mean rise of GRPO >= +{study.target_rise:.2f}": result["mean_delta_grpo"] >= study.target_rise,
+            f"control's mean change within +/-{study.control_band:.2f}":
+                abs(result["mean_delta_control"]) <= study.control_band,
+            "GRPO above its control in every seed": all(r["after_grpo"] > r["after_control"] for r in result["seeds"])}
+
+
 def _curve(run: Path) -> list[tuple[int, float]]:
     if not (run / "metrics.jsonl").exists():  # a control that was not run (control_runs false)
         return []
@@ -238,6 +255,7 @@ def collect(study: StudyArguments, out: Path, model: str, tasks: list[str], tria
         before = _reward(out / f"before-{s}")
         grpo, control = _reward(out / f"after-grpo-{s}"), _reward(out / f"after-control-{s}")
         seeds.append({"seed": s, "before": before, "after_grpo": grpo, "after_control": control,
+                      "se": {k: _se(out / f"{k}-{s}") for k in ("before", "after-grpo", "after-control")},
                       "delta_grpo": grpo - before, "delta_control": control - before,
                       "train_curve_grpo": _curve(out / f"grpo-{s}"), "train_curve_control": _curve(out / f"control-{s}")})
         for split in splits:
@@ -253,6 +271,7 @@ def collect(study: StudyArguments, out: Path, model: str, tasks: list[str], tria
               "seeds": seeds, "mean_delta_grpo": mean("delta_grpo"), "mean_delta_control": mean("delta_control"),
               "mean_before": mean("before"), "mean_after_grpo": mean("after_grpo"),
               "mean_after_control": mean("after_control")}
+    result["checks"] = checks(study, result)
     if splits:
         result |= {"heldout_tasks": study.heldout_tasks, "heldout_trials": study.heldout_trials, "heldout": {
             split: {"before": _pass(out / f"heldout-{split}-before"),
@@ -304,6 +323,12 @@ def print_result(result: dict) -> None:
               f"{r['delta_grpo']:+.3f} | {r['delta_control']:+.3f} |")
     print(f"| mean | {result['mean_before']:.3f} | {result['mean_after_grpo']:.3f} | "
           f"{result['mean_after_control']:.3f} | {result['mean_delta_grpo']:+.3f} | {result['mean_delta_control']:+.3f} |")
+    ses = [v for r in result["seeds"] for v in r.get("se", {}).values() if v is not None]
+    if ses:
+        print(f"\nstandard error of one evaluation ({result['episodes_per_evaluation']} episodes): "
+              f"{min(ses):.3f}-{max(ses):.3f}")
+    for name, passed in result.get("checks", {}).items():
+        print(f"{'pass' if passed else 'FAIL'}: {name}")
     for split, h in result.get("heldout", {}).items():
         print(f"\nheld-out {split} ({result['heldout_tasks']} tasks x {result['heldout_trials']} trials): pass^1 "
               f"{h['before']['pass^1']:.3f} before, {h['grpo_pass^1_mean']:.3f} after GRPO, "

@@ -40,6 +40,11 @@ def test_study_collects_deltas_per_seed_and_plots(tmp_path):
     heldout = result["heldout"]["test"]
     assert heldout["before"]["pass^1"] == 0.0 and heldout["grpo_pass^1_mean"] == pytest.approx(0.15)
     assert heldout["control_pass^1_mean"] == pytest.approx(0.05)
+    # mean rise +0.175 >= 0.15, control -0.01 within 0.05, GRPO above the control in both seeds
+    assert result["checks"] == dict.fromkeys(learning_study.checks(study, result), True)
+    assert result["seeds"][0]["se"] == {"before": None, "after-grpo": None, "after-control": None}
+    study.target_rise = 0.2
+    assert list(learning_study.checks(study, result).values()) == [False, True, True]
     # Without control runs the start model's held-out evaluation stands in for every control's.
     study.control_runs = False
     result = learning_study.collect(study, tmp_path, "warm", ["a", "b"], 5)

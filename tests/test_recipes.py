@@ -264,6 +264,7 @@ def test_pass_hat_k_matches_a_hand_computation():
     assert res["pass^1"] == pytest.approx((2 / 3 + 1 / 3) / 2)
     assert res["pass^2"] == pytest.approx((1 / 3 + 0) / 2)
     assert res["pass^3"] == 0.0 and res["tasks"] == 2 and res["faulted_episodes"] == 0
+    assert res["reward_se@1"] == pytest.approx((0.5 * 0.5 * 6 / 5 / 6) ** 0.5)  # 3 of the 6 episodes passed
 
 
 def test_infrastructure_faults_are_counted_not_scored(capsys):
