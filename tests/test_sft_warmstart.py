@@ -120,13 +120,13 @@ def test_sft_run_trains_and_saves_a_loadable_model(tiny_checkpoint, tmp_path):
 
 def test_packed_sft_run_equals_the_padded_one(tiny_checkpoint, tmp_path):
     """`--pack_episodes true`: two retail expert episodes a step, their shared policy prompt computed once in one
-    prefix-tree row; the same losses, step by step, as TRL's padded SFT of the same batches."""
+    prefix-tree row; the same loss as TRL's padded SFT of the same batch (gradients: tests/test_packed_sft.py)."""
     from trainer import PackedSFTTrainer
 
     losses = {}
     for pack in ("true", "false"):
         trainer, _ = sft_warmstart.build([
-            "--task_ids", "105", "88", "--max_steps", "2", "--learning_rate", "1e-2", "--per_device_train_batch_size",
+            "--task_ids", "105", "88", "--max_steps", "1", "--learning_rate", "1e-2", "--per_device_train_batch_size",
             "2", "--logging_steps", "1", "--disable_tqdm", "true", "--pack_episodes", pack, "--seed", "0",
             "--model_name_or_path", str(tiny_checkpoint()), "--output_dir", str(tmp_path / pack)])
         assert isinstance(trainer, PackedSFTTrainer) == (pack == "true")
@@ -134,7 +134,7 @@ def test_packed_sft_run_equals_the_padded_one(tiny_checkpoint, tmp_path):
         losses[pack] = [row["loss"] for row in trainer.state.log_history if "loss" in row]
         if pack == "true":
             assert [len(r) for r in trainer.update_packer.last_rows] == [2]  # both episodes in one tree row
-    assert len(losses["true"]) == 2 and losses["true"] == pytest.approx(losses["false"], rel=1e-4)
+    assert len(losses["true"]) == 1 and losses["true"] == pytest.approx(losses["false"], rel=1e-4)
 
 
 def fails_with(capsys, *argv) -> str:
