@@ -100,7 +100,7 @@ class RolloutWorker:
         envs = self.pool[: len(rows)]
         self._timeout = self._env_time_limit(envs[0]) if envs else self.args.env_timeout_s
         self._reset(episodes, envs)
-        while (n := self._global_max(sum(not e.done for e in episodes))) > 0:
+        while (n := self.global_max(sum(not e.done for e in episodes))) > 0:
             live = [(e, env) for e, env in zip(episodes, envs, strict=True) if not e.done]
             actions = self._sample_turn([e for e, _ in live], n, episodes)
             self._step([(e, env, a) for (e, env), a in zip(live, actions, strict=True) if not e.done])
@@ -119,7 +119,8 @@ class RolloutWorker:
             return self.args.env_timeout_s
         return self.args.env_timeout_s + user_limit
 
-    def _global_max(self, n: int) -> int:
+    def global_max(self, n: int) -> int:
+        """`n`'s maximum over processes (every process calls it at the same point)."""
         if self.accelerator is None or self.accelerator.num_processes == 1:
             return n
         return int(self.accelerator.gather(torch.tensor([n], device=self.accelerator.device)).max().item())

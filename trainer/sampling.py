@@ -48,13 +48,13 @@ class DynamicSampler:
         if group_size < 2:
             raise ValueError(f"dynamic sampling needs groups of at least 2 rollouts, got num_generations={group_size}")
         self.rows, self.group_size, self.max_rounds, self.seed = [dict(r) for r in rows], group_size, max_rounds, seed
+        self.keys = [task_key(r) for r in self.rows]
         self.any_process = any_process
         self.groups: dict[str, int] = defaultdict(int)
         self.mixed: dict[str, int] = defaultdict(int)
 
     def weights(self) -> np.ndarray:
-        keys = [task_key(r) for r in self.rows]
-        w = np.array([(self.mixed[k] + 1) / (self.groups[k] + 2) for k in keys], dtype=np.float64)
+        w = np.array([(self.mixed[k] + 1) / (self.groups[k] + 2) for k in self.keys], dtype=np.float64)
         return w / w.sum()
 
     def split(self, rows: Sequence[dict], episodes: list[Episode]) -> list[range]:

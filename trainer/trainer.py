@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium
-import torch
 from datasets import Dataset, IterableDataset
 from transformers import PrinterCallback, ProgressCallback
 from trl import GRPOTrainer
@@ -150,7 +149,7 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
                                  f"map-style datasets.Dataset, got {type(train_dataset).__name__}")
             rank = self.accelerator.process_index
             self.dynamic_sampler = DynamicSampler(train_dataset, args.num_generations, args.max_resample_rounds,
-                                                  seed=args.seed * 1_000_003 + rank, any_process=self._any_process)
+                                                  seed=args.seed * 1_000_003 + rank, any_process=lambda flag: self.rollout_worker.global_max(int(flag)) > 0)
         self.episode_metrics = EpisodeMetrics(self.accelerator, args.success_threshold, args.reward_window)
         self.evaluations: dict[int, list[float]] = {}  # eval step -> task reward of every scored episode
         self.episodes_path = Path(args.output_dir) / EPISODES_FILE
@@ -201,11 +200,6 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
             raise AllEpisodesFailed(f"every episode of the training batch of step {step + 1} ended by an infrastructure "
                                     f"fault, so there is nothing to train on (first: {first}); episodes in "
                                     f"{self.episodes_path}")
-
-    def _any_process(self, flag: bool) -> bool:
-        if self.accelerator.num_processes == 1:
-            return flag
-        return bool(self.accelerator.gather(torch.tensor([int(flag)], device=self.accelerator.device)).max().item())
 
     def training_step(self, model, inputs, num_items_in_batch=None):
         """Times the update: the step's wall time minus the rollout that `_prepare_inputs` ran inside it."""
