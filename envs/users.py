@@ -489,7 +489,7 @@ class OpenAIUser(UserSimulator):
     is not a chat message is retried ``max_retries`` times with exponential backoff from ``backoff_s``; another 4xx
     is not. Then ``UserSimulatorError`` names the endpoint, every attempt's failure kind and the last error. So one
     call takes at most ``time_limit_s``. litellm's own retries are off, so the bound is ours. The default timeout
-    fits a 135M model on a 2-core CPU server answering 8 episodes at once (``recipes/user_server_benchmark.py``).
+    fits a 135M model on a 2-core CPU server answering 8 episodes at once (``benchmarks/user_server_benchmark.py``).
     """
 
     def __init__(self, model: str, api_base: str | None, api_key: str | None = None, provider: str | None = "openai",

@@ -6,7 +6,7 @@ backend with transformers' AttentionInterface / AttentionMaskInterface, for any 
 
 from transformers import AutoConfig, AutoModel, AutoModelForCausalLM
 
-from . import sink_flex  # noqa: F401  (registers attn_implementation="sink_flex")
+from . import sink_flex  # noqa: F401  (registers attn_implementation="sink_flex"; the backend lives in sink_flex/)
 from .configuration_sinkmoe import SinkMoeConfig
 from .modeling_sinkmoe import SinkMoeForCausalLM, SinkMoeModel, SinkMoePreTrainedModel
 

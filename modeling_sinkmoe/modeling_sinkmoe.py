@@ -24,7 +24,7 @@ from transformers.utils.deprecation import deprecate_kwarg
 from transformers.utils.output_capturing import OutputRecorder, capture_outputs
 
 from .configuration_sinkmoe import SinkMoeConfig
-from .masks import visible_prefix_overlay
+from .sink_flex import VisiblePrefix
 
 
 class SinkMoeRMSNorm(nn.Module):
@@ -273,7 +273,7 @@ class SinkMoeModel(SinkMoePreTrainedModel):
         kw = {"config": self.config, "inputs_embeds": inputs_embeds, "attention_mask": attention_mask, "cache": cache,
               "position_ids": position_ids}
         p = self.config.visible_prefix_length
-        overlay = visible_prefix_overlay(p) if p else None  # sink_flex recognizes it: no per-tile mask work
+        overlay = VisiblePrefix(p) if p else None  # sink_flex recognizes it: no per-tile mask work
         return {
             "full_attention": create_causal_mask(**kw),
             "sliding_attention": create_sliding_window_causal_mask(**kw, or_mask_function=overlay),

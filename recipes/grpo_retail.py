@@ -30,6 +30,7 @@ os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
 
 import dry_run  # noqa: E402  (the recipes folder is on sys.path when a recipe runs)
 import recipe_utils as ru  # noqa: E402
+import sft_warmstart  # noqa: E402  (builds the warm start)
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "tiny_cpu.yaml"
 
@@ -86,7 +87,7 @@ def warm_start(script: RetailArguments):
     if not config.exists():
         raise ru.RecipeError(f"warm_start_config {script.warm_start_config!r} is neither a file nor a config in "
                              f"{Path(__file__).parent / 'configs'}")
-    return ru.default_warm_start_checkpoint(config)
+    return sft_warmstart.warm_start_checkpoint(config)
 
 
 def resume_point(args) -> str | None:

@@ -13,6 +13,7 @@ template) fails with one `error:` line before training and writes nothing.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import time
@@ -142,6 +143,22 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"SFT done: {summary['steps']} steps in {summary['train_seconds']} s, loss {summary['first_loss']} -> "
               f"{summary['last_loss']}; model in {trainer.args.output_dir}")
     return summary
+
+
+def warm_start_checkpoint(config: Path = DEFAULT_CONFIG) -> Path:
+    """The tiny SinkMoe after this script with `--config config`, in the cache folder, built the first time.
+
+    The folder is named after the config's hash, so editing the config builds a new warm start; the build runs in a
+    temporary folder that is renamed into place when complete, so an interrupted build leaves nothing usable behind.
+    """
+    text = Path(config).read_text(encoding="utf-8")
+    path = ru.cache_dir() / f"warm-sinkmoe-{hashlib.sha256(text.encode()).hexdigest()[:12]}"
+    if not (path / ru.COMPLETE_MARKER).exists():
+        print(f"building the warm-start checkpoint (first use, a few minutes): {config.name} -> {path}", flush=True)
+        ru.write_folder_atomic(path, lambda folder: main([
+            "--config", str(config), "--output_dir", str(folder), "--overwrite_output_dir", "true",
+            "--disable_tqdm", "true"]))
+    return path
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@
     python tests/gpu_check.py                 # tests + table
     python tests/gpu_check.py --skip-tests    # table only
 
-The table uses the fixed GptOss config of recipes/memory_benchmark.py (4 layers, sliding 128 / full, GQA 8/2) in
+The table uses the fixed GptOss config of benchmarks/memory_benchmark.py (4 layers, sliding 128 / full, GQA 8/2) in
 bf16, batch 1, one forward + backward with labels after one warm-up step (so compilation is not timed), and reports
 ``torch.cuda.max_memory_allocated`` during the step minus the memory allocated before it, the number of graphs the
 compiled flex region holds in this process so far (``flex_cuda.compiled_graph_count``; lengths are dynamic, so it
@@ -31,11 +31,11 @@ def measure(backend: str, length: int, dtype) -> dict:
     import torch.nn.attention.flex_attention as torch_flex
     from transformers import AutoModelForCausalLM
 
-    sys.path.insert(0, str(ROOT / "recipes"))
+    sys.path.insert(0, str(ROOT / "benchmarks"))
     from memory_benchmark import gpt_oss_cpu  # the "gpt-oss-small" preset
 
     import modeling_sinkmoe  # noqa: F401
-    from modeling_sinkmoe import flex_cuda
+    from modeling_sinkmoe.sink_flex import flex_cuda
 
     torch.manual_seed(0)
     torch_flex._WARNINGS_SHOWN.discard("flex_attention_performance")  # count every uncompiled call, not the first

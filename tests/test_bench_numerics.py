@@ -1,4 +1,4 @@
-"""recipes/bench_numerics.py: its fp64 reference is right, the measured errors rank as documented, bad input fails."""
+"""benchmarks/bench_numerics.py: its fp64 reference is right, the measured errors rank as documented, bad input fails."""
 
 import sys
 from pathlib import Path
@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 from bench_numerics import (  # noqa: E402
     attention_errors,

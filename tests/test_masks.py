@@ -11,15 +11,9 @@ from transformers import GptOssConfig, masking_utils
 from transformers.masking_utils import create_causal_mask, create_sliding_window_causal_mask
 
 import modeling_sinkmoe  # noqa: F401  (registers sink_flex)
-from modeling_sinkmoe import blockwise, flex_cuda
-from modeling_sinkmoe.masks import (
-    SinkFlexMask,
-    block_structure,
-    recognize_mask_function,
-    structure_mask,
-    visible_prefix_overlay,
-)
-from modeling_sinkmoe.sink_flex import sink_flex_mask
+from modeling_sinkmoe.sink_flex import SinkFlexMask, VisiblePrefix, blocks, blockwise, flex_cuda, sink_flex_mask
+from modeling_sinkmoe.sink_flex.blocks import block_structure
+from modeling_sinkmoe.sink_flex.masks import is_standard_mask_function, structure_mask
 
 
 def _grid(q_len, kv_len, b=1):
@@ -54,16 +48,22 @@ def test_sink_flex_mask_mod_offsets_and_padding():
     assert torch.equal(_evaluate(mask.mask_mod, 3, 12), reference_visible(3, 12, 19, 10, 8)[:, 0])
 
 
-def test_recognize_mask_function():
-    assert recognize_mask_function(masking_utils.causal_mask_function) == (None, 0)
+def test_standard_mask_functions_are_recognized_and_nothing_else():
+    assert is_standard_mask_function(masking_utils.causal_mask_function, sliding=False, prefix=0)
     sliding = masking_utils.sliding_window_causal_mask_function(7)
-    assert recognize_mask_function(sliding) == (7, 0)
-    assert recognize_mask_function(masking_utils.or_masks(sliding, visible_prefix_overlay(3))) == (7, 3)
+    assert is_standard_mask_function(sliding, sliding=True, prefix=0)
+    with_prefix = masking_utils.or_masks(sliding, VisiblePrefix(3))
+    assert is_standard_mask_function(with_prefix, sliding=True, prefix=3)
+    # the prefix is data from the config: an overlay that disagrees with it, or a missing one, is not standard
+    assert not is_standard_mask_function(with_prefix, sliding=True, prefix=4)
+    assert not is_standard_mask_function(with_prefix, sliding=True, prefix=0)
+    assert not is_standard_mask_function(sliding, sliding=True, prefix=3)
+    assert not is_standard_mask_function(sliding, sliding=False, prefix=0)
     # anything else is not analytic: the exact function will be evaluated on every tile
-    assert recognize_mask_function(masking_utils.or_masks(sliding, lambda b, h, q, kv: kv < 3)) is None
-    assert recognize_mask_function(masking_utils.and_masks(sliding, lambda b, h, q, kv: kv >= 0)) is None
-    assert recognize_mask_function(masking_utils.bidirectional_mask_function) is None
-    assert recognize_mask_function(lambda b, h, q, kv: kv <= q) is None
+    assert not is_standard_mask_function(masking_utils.or_masks(sliding, lambda b, h, q, kv: kv < 3), True, 3)
+    assert not is_standard_mask_function(masking_utils.and_masks(sliding, lambda b, h, q, kv: kv >= 0), True, 0)
+    assert not is_standard_mask_function(masking_utils.bidirectional_mask_function, sliding=False, prefix=0)
+    assert not is_standard_mask_function(lambda b, h, q, kv: kv <= q, sliding=False, prefix=0)
 
 
 PARAMS = list(
@@ -76,10 +76,10 @@ PARAMS = list(
 )
 
 
-@pytest.mark.parametrize("shape,window,prefix,blocks", PARAMS)
-def test_block_structure_is_exact_superset_and_full_subset(shape, window, prefix, blocks):
+@pytest.mark.parametrize("shape,window,prefix,block_sizes", PARAMS)
+def test_block_structure_is_exact_superset_and_full_subset(shape, window, prefix, block_sizes):
     q_len, kv_len, q_off, kv_off = shape
-    bq, bk = blocks
+    bq, bk = block_sizes
     dense = reference_visible(q_len, kv_len, q_off, kv_off, window, prefix)[0, 0]
     any_vis, all_vis = block_structure(q_len, kv_len, q_off, kv_off, window, prefix, bq, bk)
     for i, j in itertools.product(range(any_vis.shape[0]), range(any_vis.shape[1])):
@@ -106,21 +106,21 @@ def test_analytic_block_mask_on_cpu(window, prefix, padded):
     dense = reference_visible(s, s, window=window, prefix=prefix, padding=pad)[:, 0]  # [B, S, S]
     assert block_mask.kv_num_blocks.shape[:2] == (1, 1)  # B = H = 1 always: padding is data for the mask_mod
     assert torch.equal(_evaluate(block_mask.mask_mod, s, s, b), dense)  # the exact mask_mod
-    blocks = block_mask.to_dense()[0, 0]
+    visited = block_mask.to_dense()[0, 0]
     full_idx = block_mask.full_kv_indices
     full = _ordered_to_dense(block_mask.full_kv_num_blocks, full_idx, full_idx.shape[-1])[0, 0]
-    n = blocks.shape[-1]
+    n = visited.shape[-1]
     for i, j in itertools.product(range(n), range(n)):
         tile = dense[:, i * 128 : (i + 1) * 128, j * 128 : (j + 1) * 128]
-        if not blocks[i, j]:
+        if not visited[i, j]:
             assert not tile.any(), (i, j)  # every visible pair is in a listed tile
         if full[i, j]:
             assert tile.all() and tile.shape[-1] == 128 and not padded, (i, j)  # full tiles skip the mask_mod
 
 
 def test_block_tables_cache():
-    flex_cuda._CACHE.clear()
-    tables = lambda m: flex_cuda.block_tables(m, "cpu", sink=True)  # noqa: E731
+    flex_cuda.TABLES.clear()
+    tables = lambda m: flex_cuda.TABLES.get(m, "cpu", sink=True, block=flex_cuda.FLEX_BLOCK)  # noqa: E731
     first = tables(SinkFlexMask(1, 256, 256, 0, 0, 128, 0, None, None))
     again = tables(SinkFlexMask(3, 256, 256, 0, 0, 128, 0, None, None))  # next step / batch
     other = tables(SinkFlexMask(1, 256, 256, 0, 0, None, 0, None, None))  # full layer
@@ -131,11 +131,11 @@ def test_block_tables_cache():
     pad2 = torch.ones(2, 256, dtype=torch.bool)
     pad2[1, 200:] = False
     assert tables(SinkFlexMask(2, 256, 256, 0, 0, 128, 0, pad2, None)) is padded  # next padded batch: no rebuild
-    assert padded is not first and len(flex_cuda._CACHE) == 3
+    assert padded is not first and len(flex_cuda.TABLES) == 3
 
 
 def _visited_pairs(mask):
-    plan = blockwise.make_plan(mask, blockwise.Q_BLOCK, blockwise.KV_BLOCK, blockwise.KV_CHUNK)
+    plan = blocks.plan_for(mask, blockwise.Q_BLOCK, blockwise.KV_BLOCK, blockwise.KV_CHUNK)
     return sum((q1 - q0) * (k1 - k0) for q0, q1, chunks in plan for k0, k1, _ in chunks), plan
 
 
@@ -215,7 +215,7 @@ def test_registered_mask_function_refuses_bidirectional():
 
 
 def test_sinkmoe_sliding_mask_is_recognized_as_window_plus_prefix():
-    """SinkMoe builds its sliding masks with visible_prefix_overlay, so sink_flex gets them as analytic masks."""
+    """SinkMoe builds its sliding masks with a VisiblePrefix overlay, so sink_flex gets them as analytic masks."""
     from modeling_sinkmoe import SinkMoeConfig, SinkMoeForCausalLM
 
     config = SinkMoeConfig(vocab_size=32, hidden_size=16, intermediate_size=16, num_hidden_layers=2,
@@ -226,18 +226,19 @@ def test_sinkmoe_sliding_mask_is_recognized_as_window_plus_prefix():
     masks = model._masks(embeds, None, None, torch.arange(30)[None])
     sliding = masks["sliding_attention"]
     assert sliding.analytic and (sliding.window, sliding.prefix) == (6, 4)
-    assert torch.equal(_evaluate(visible_prefix_overlay(4), 30, 30) | _evaluate(
+    assert torch.equal(_evaluate(VisiblePrefix(4), 30, 30) | _evaluate(
         masking_utils.sliding_window_causal_mask_function(6), 30, 30), reference_visible(30, 30, window=6, prefix=4)[:, 0])
 
 
-@pytest.mark.parametrize("shape,window,prefix,blocks", PARAMS[::3])
-def test_blockwise_plan_agrees_with_block_structure(shape, window, prefix, blocks):
-    """The blockwise planner (interval arithmetic) and block_structure (tensor arithmetic) are written separately."""
+@pytest.mark.parametrize("shape,window,prefix,block_sizes", PARAMS[::3])
+def test_blockwise_plan_emits_exactly_the_block_structure(shape, window, prefix, block_sizes):
+    """The blockwise kernel's plan visits exactly the structure's tiles, and marks full exactly its full ones (the
+    structure itself is checked against the dense oracle above)."""
     q_len, kv_len, q_off, kv_off = shape
-    bq, bk = blocks
+    bq, bk = block_sizes
     mask = SinkFlexMask(1, q_len, kv_len, q_off, kv_off, window, prefix, None, None)
-    any_vis, all_vis = mask.block_structure(bq, bk)
-    plan = blockwise.make_plan(mask, bq, bk, 10**9)
+    any_vis, all_vis = block_structure(q_len, kv_len, q_off, kv_off, window, prefix, bq, bk)
+    plan = blocks.plan_for(mask, bq, bk, 10**9)
     assert len(plan) == any_vis.shape[0]
     for i, (_, _, chunks) in enumerate(plan):
         visited = torch.zeros(any_vis.shape[1], dtype=torch.bool)
@@ -282,7 +283,7 @@ def _tree_reference(length, position, paths, window, prefix):
 
 @pytest.mark.parametrize("window,prefix,block", [(None, 0, 4), (5, 0, 4), (5, 3, 4), (6, 2, 8), (None, 0, 128)])
 def test_prefix_tree_mask_and_blocks_follow_each_sequence(window, prefix, block):
-    from modeling_sinkmoe.masks import prefix_tree_block_mask
+    from modeling_sinkmoe.sink_flex import prefix_tree_block_mask
 
     position, reach, paths = _tree_row()
     length = position.shape[0]

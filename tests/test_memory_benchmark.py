@@ -1,4 +1,4 @@
-"""recipes/memory_benchmark.py: checks before anything runs, per-point failure reporting, and its outputs."""
+"""benchmarks/memory_benchmark.py: checks before anything runs, per-point failure reporting, and its outputs."""
 
 import json
 import sys
@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import memory_benchmark as mb  # noqa: E402
 

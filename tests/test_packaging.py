@@ -41,7 +41,7 @@ def _imports(path: Path) -> set[str]:
 
 def _third_party(folder: str) -> dict[str, set[str]]:
     """Third-party module -> the files of `folder` that import it (not stdlib, not this project's own modules)."""
-    own = set(LIBRARY) | {p.stem for p in ROOT.glob("recipes/*.py")} | {p.stem for p in ROOT.glob("tests/*.py")}
+    own = set(LIBRARY) | {p.stem for folder in ("recipes", "benchmarks", "tests") for p in ROOT.glob(f"{folder}/*.py")}
     found: dict[str, set[str]] = {}
     for path in sorted((ROOT / folder).rglob("*.py")):
         for name in _imports(path) - own - set(sys.stdlib_module_names) - {"__future__"}:
@@ -49,7 +49,7 @@ def _third_party(folder: str) -> dict[str, set[str]]:
     return found
 
 
-@pytest.mark.parametrize("folder", [*LIBRARY, "recipes", "tests"])
+@pytest.mark.parametrize("folder", [*LIBRARY, "recipes", "benchmarks", "tests"])
 def test_every_import_comes_from_a_declared_distribution(folder):
     declared = CORE if folder in LIBRARY else CORE | EXTRAS
     undeclared = {name: sorted(files) for name, files in _third_party(folder).items()

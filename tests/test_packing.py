@@ -24,10 +24,9 @@ from datasets import Dataset
 from transformers import AutoModelForCausalLM, AutoTokenizer, masking_utils
 from trl import GRPOTrainer
 
-from modeling_sinkmoe import blockwise
-from modeling_sinkmoe.masks import prefix_tree_block_mask
-from trainer import Episode, MultiTurnGRPOConfig, MultiTurnGRPOTrainer, adapter, packing
-from trainer.packing import UpdatePacker, plan_rows, real_spans
+from modeling_sinkmoe.sink_flex import blockwise, prefix_tree_block_mask, real_spans
+from trainer import Episode, MultiTurnGRPOConfig, MultiTurnGRPOTrainer, packing
+from trainer.packing import UpdatePacker, plan_rows
 
 TOL = 1e-5
 PROMPTS_EQUAL = (12, 12, 12, 12)
@@ -283,7 +282,7 @@ def test_probe_failure_falls_back_to_padded(attn, checkpoints, tmp_path, monkeyp
     line. Broken here: transformers' packed detection (eager: documents from position ids), the prefix-tree mask
     (sink_flex: every key reaches the end of the row)."""
     monkeypatch.setattr(masking_utils, "find_packed_sequence_indices", lambda position_ids: None)
-    monkeypatch.setattr(adapter, "prefix_tree_block_mask", _crossing_tree_mask)
+    monkeypatch.setattr(packing, "prefix_tree_block_mask", _crossing_tree_mask)
     trainer = _trainer(checkpoints[0], tmp_path, attn, num_iterations=1, beta=0.0)
     episodes = _episodes(PROMPTS_UNEQUAL)
     padded = _update(trainer, episodes, None)
@@ -337,9 +336,9 @@ def test_dummy_rows_even_out_forward_calls(checkpoints, tmp_path, monkeypatch):
     episodes = _episodes(PROMPTS_EQUAL)
     padded = _update(trainer, episodes, None)
     calls = []
-    forward = adapter.PackedForward.__call__
-    monkeypatch.setattr(adapter.PackedForward, "global_max", lambda self, v: [v[0], v[1] + 2] if len(v) > 1 else v)
-    monkeypatch.setattr(adapter.PackedForward, "__call__",
+    forward = packing.PackedForward.__call__
+    monkeypatch.setattr(packing.PackedForward, "global_max", lambda self, v: [v[0], v[1] + 2] if len(v) > 1 else v)
+    monkeypatch.setattr(packing.PackedForward, "__call__",
                         lambda self, row: calls.append(row.input_ids.shape) or forward(self, row))
     packed = _update(trainer, episodes, UpdatePacker())
     rows = len(trainer.update_packer.last_rows)

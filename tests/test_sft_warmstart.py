@@ -187,7 +187,7 @@ def test_warm_start_build_is_deterministic(tiny_checkpoint, tmp_path):
 
 
 def test_cached_warm_start_is_built_once_and_atomically(monkeypatch, tmp_path):
-    """`default_warm_start_checkpoint` (stubbed SFT) builds only while the cache holds no complete folder, replaces an
+    """`sft_warmstart.warm_start_checkpoint` (stubbed SFT) builds only while the cache holds no complete folder, replaces an
     incomplete one, and leaves no temporary folder behind."""
     calls = []
 
@@ -198,12 +198,12 @@ def test_cached_warm_start_is_built_once_and_atomically(monkeypatch, tmp_path):
 
     monkeypatch.setenv("SINKFLEX_CACHE", str(tmp_path))
     monkeypatch.setattr(sft_warmstart, "main", fake_sft)
-    first = ru.default_warm_start_checkpoint()
+    first = sft_warmstart.warm_start_checkpoint()
     (first / "model.safetensors").write_bytes(b"half")
     (first / ru.COMPLETE_MARKER).unlink()  # as a copy left by an older, interrupted build would be
-    again = ru.default_warm_start_checkpoint()
+    again = sft_warmstart.warm_start_checkpoint()
     assert again == first and len(calls) == 2 and (again / "model.safetensors").read_bytes() == b"weights"
-    assert ru.default_warm_start_checkpoint() == first and len(calls) == 2
+    assert sft_warmstart.warm_start_checkpoint() == first and len(calls) == 2
     assert [p.name for p in tmp_path.iterdir()] == [first.name]
 
 

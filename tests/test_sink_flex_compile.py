@@ -2,7 +2,7 @@
 the hard failure instead of a dense fallback, cached tables for padded batches, tile kinds, one q/k/v dtype, and the
 sink-as-key arithmetic (forward and backward) against the fp64 oracle.
 
-Emulation: ``sink_flex._compile_flex`` is made to say "compile" on CPU, the region is compiled with dynamo's
+Emulation: ``attention.compiles_flex`` is made to say "compile" on CPU, the region is compiled with dynamo's
 counting backend over ``aot_eager`` (same front end, guards and recompile decisions as Inductor, and AOTAutograd's
 tracing as Inductor uses it, which also matters under activation checkpointing; the graph then runs eagerly) and
 PyTorch's CPU-only refusal of flex backward (``_validate_device``) is lifted, so training steps run through flex too.
@@ -22,30 +22,27 @@ from torch._dynamo.testing import CompileCounterWithBackend
 from torch.nn.attention.flex_attention import create_block_mask
 from transformers import DynamicCache
 
-from modeling_sinkmoe import flex_cuda, sink_flex
-from modeling_sinkmoe.masks import SinkFlexMask
+from modeling_sinkmoe.sink_flex import SinkFlexMask, attention, flex_cuda
+from modeling_sinkmoe.sink_flex.masks import data_mask
 
 UNCOMPILED = "flex_attention called without torch.compile"
 
 
 def emulate(monkeypatch, backend="aot_eager"):
     """The CUDA kernel selection and compile path on CPU; returns (counter, keys of the compiled calls). A key is
-    what dynamo may specialize (grad mode, requires_grad, sizes 1, overlay code) plus, last, Inductor's
-    ``q_len < 128`` (not a dynamo guard: the emulated graphs are the distinct keys without it)."""
+    the code's own :class:`flex_cuda.GraphKey` of the call plus, last, Inductor's ``q_len < 128``
+    (:func:`flex_cuda.inductor_split`, not a dynamo guard: the emulated graphs are the distinct keys without it)."""
     torch._dynamo.reset()
     flex_cuda.compiled.cache_clear()
     counter, keys = CompileCounterWithBackend(backend), []
     monkeypatch.setattr(flex_cuda, "COMPILE_BACKEND", counter)
-    monkeypatch.setattr(sink_flex, "_compile_flex", lambda device: True)
+    monkeypatch.setattr(attention, "compiles_flex", lambda device: True)
     monkeypatch.setattr(torch_flex, "_validate_device", lambda *a: None)
     monkeypatch.setenv("SINK_FLEX_KERNEL", "flex")
     real = flex_cuda.run_compiled
 
     def spy(q, k, v, inputs, scale, sinks):
-        grads = tuple(t is not None and t.requires_grad for t in (q, k, v, sinks))
-        n_q, n_kv = inputs.tables[0].shape[-1], inputs.tables[1].shape[-1]  # dims dynamo specializes at 1
-        overlay = None if inputs.extra is None else inputs.extra.__code__
-        keys.append((torch.is_grad_enabled(), grads, q.shape[0] == 1, n_q == 1, n_kv == 1, overlay, q.shape[2] < 128))
+        keys.append((*flex_cuda.graph_key(q, k, v, inputs, sinks), flex_cuda.inductor_split(q)))
         return real(q, k, v, inputs, scale, sinks)
 
     monkeypatch.setattr(flex_cuda, "run_compiled", spy)
@@ -83,8 +80,13 @@ def _rl_sequence(model, device="cpu"):
             cache = DynamicCache(config=model.config)
             model(input_ids=ids, attention_mask=attn, cache=cache, use_cache=True)
             more, _ = _padded(40, (0, 0, 0, 0), seq + 1, device)
-            model(input_ids=more, attention_mask=torch.cat([attn, torch.ones_like(more)], 1), cache=cache)
-            lengths |= {seq, seq + 40}
+            attn = torch.cat([attn, torch.ones_like(more)], 1)
+            model(input_ids=more, attention_mask=attn, cache=cache)
+            for step in range(2):  # decode steps (one query each: the forced flex kernel takes them too)
+                one, _ = _padded(1, (0, 0, 0, 0), seq + 2 + step, device)
+                attn = torch.cat([attn, torch.ones_like(one)], 1)
+                model(input_ids=one, attention_mask=attn, cache=cache)
+            lengths |= {seq, seq + 40, seq + 42}
         for seq, pads in ((230, (0, 5, 60, 9)), (301, (0, 0, 0, 0))):  # scoring with the old policy / reference
             model(*_padded(seq, pads, seq, device))
             lengths.add(seq)
@@ -134,13 +136,13 @@ def test_rl_call_sequence_compiles_a_bounded_known_set_of_graphs(emulated):
         warnings.filterwarnings("error", message=UNCOMPILED)  # an eager flex call would raise here
         lengths = _rl_sequence(model)
     assert len(lengths) >= 8 and len(keys) >= 20
-    # one graph per combination of what dynamo may specialize (grad mode, requires_grad, sizes 1, overlay code),
+    # one graph per GraphKey (grad mode, requires_grad, sizes 1 incl. a decode step's one query, overlay code),
     # none for lengths, padding, offsets, the layer type or activation checkpointing
     graphs, dynamo_keys = flex_cuda.compiled_graph_count(), {key[:-1] for key in keys}
     print(f"compiled graphs: {graphs} for {len(keys)} flex calls over lengths {sorted(lengths)}; "
           f"with Inductor's q_len < 128 split at most {len(set(keys))}")
     assert graphs == len(dynamo_keys), (graphs, sorted(dynamo_keys, key=str))
-    assert graphs <= 6 and len(set(keys)) <= flex_cuda.MAX_GRAPHS // 8
+    assert graphs <= 7 and len(set(keys)) <= flex_cuda.MAX_GRAPHS // 8  # 6 before decode steps had a key
     before = graphs
     _rl_sequence(model)  # a second epoch: nothing new
     assert flex_cuda.compiled_graph_count() == before
@@ -185,10 +187,9 @@ def test_recompile_limit_is_a_hard_error(emulated, monkeypatch):
 
 def test_padded_batches_reuse_cached_tables(monkeypatch):
     """A padded RL batch builds its tables once per layer type, and the next padded batch of that length none."""
-    flex_cuda._CACHE.clear()
-    builds = []
-    real = flex_cuda._build_tables
-    monkeypatch.setattr(flex_cuda, "_build_tables", lambda *a: builds.append(a[1:]) or real(*a))
+    flex_cuda.TABLES.clear()
+    builds = lambda: flex_cuda.TABLES.builds - start  # noqa: E731
+    start = flex_cuda.TABLES.builds
     monkeypatch.setenv("SINK_FLEX_KERNEL", "flex")
     eager, ours = _pair("gpt_oss")
     with torch.no_grad():
@@ -197,13 +198,13 @@ def test_padded_batches_reuse_cached_tables(monkeypatch):
             logits = ours(input_ids=ids, attention_mask=attn).logits
             want = eager(input_ids=ids, attention_mask=attn).logits
             torch.testing.assert_close(logits[attn.bool()], want[attn.bool()], atol=1e-5, rtol=0)
-            assert len(builds) == 2, (step, builds)  # sliding + full, built at step 0 only
+            assert builds() == 2, step  # sliding + full, built at step 0 only
         ours(*_padded(200, (0, 0, 0), 9))  # unpadded: full tiles skip the mask_mod, its own tables
-    assert len(builds) == 4 and all(t[0].shape[:2] == (1, 1) for t in flex_cuda._CACHE.values())
+    assert builds() == 4 and all(t[0].shape[:2] == (1, 1) for t in flex_cuda.TABLES.values())
 
 
 def _dense_mod(inputs, b, q_len, kv_len):
-    mod = flex_cuda._mask_mod(inputs.params, inputs.rows, inputs.extra)
+    mod = data_mask(inputs.params, inputs.rows, inputs.extra)
     grid = (torch.arange(b)[:, None, None], torch.zeros((), dtype=torch.long),
             torch.arange(q_len)[None, :, None], torch.arange(kv_len)[None, None, :])
     return torch.broadcast_to(mod(*grid), (b, q_len, kv_len))
@@ -266,7 +267,7 @@ def test_qkv_reach_flex_in_one_dtype_under_autocast(monkeypatch):
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         ours(input_ids=ids, attention_mask=attn)
     assert seen and set(seen) == {(torch.bfloat16,) * 3}
-    assert sink_flex.common_dtype(torch.ones(1), torch.ones(1), torch.ones(1, dtype=torch.bfloat16)) == torch.float32
+    assert attention.common_dtype(torch.ones(1), torch.ones(1), torch.ones(1, dtype=torch.bfloat16)) == torch.float32
 
 
 @pytest.mark.parametrize("window,pad", [(None, 0), (37, 23)])
@@ -299,14 +300,14 @@ def test_mask_lengths_must_match_query_and_key(monkeypatch):
     q, k, v = (torch.randn(1, 4, n, 16) for n in (20, 21, 21))
     module, sinks = torch.nn.Module(), torch.zeros(4)
     with torch.no_grad():
-        sink_flex.sink_flex_attention_forward(module, q, k, v, SinkFlexMask(1, 20, 21, 1, 0, None, 0, None, None),
+        attention.sink_flex_attention_forward(module, q, k, v, SinkFlexMask(1, 20, 21, 1, 0, None, 0, None, None),
                                               s_aux=sinks)
         with pytest.raises(ValueError, match="kv_len 20 but query has 20 and key 21"):
-            sink_flex.sink_flex_attention_forward(module, q, k, v, SinkFlexMask(1, 20, 20, 0, 0, None, 0, None, None),
+            attention.sink_flex_attention_forward(module, q, k, v, SinkFlexMask(1, 20, 20, 0, 0, None, 0, None, None),
                                                   s_aux=sinks)
         short = create_block_mask(lambda b, h, q_idx, kv_idx: kv_idx <= q_idx, 1, 1, 20, 20, device="cpu")
         with pytest.raises(ValueError, match=r"seq_lengths \(20, 20\) must equal \(q_len, kv_len\) = \(20, 21\)"):
-            sink_flex.sink_flex_attention_forward(module, q, k, v, short, s_aux=sinks)
+            attention.sink_flex_attention_forward(module, q, k, v, short, s_aux=sinks)
 
 
 def test_user_block_mask_with_non_square_blocks(monkeypatch):
@@ -322,7 +323,7 @@ def test_user_block_mask_with_non_square_blocks(monkeypatch):
     assert inputs.block == (128, 64) and inputs.tables[1].shape[-2:] == (3, 5)  # 300 keys + sink in 64-key blocks
     with torch.no_grad(), warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=UNCOMPILED)
-        out, _ = sink_flex.sink_flex_attention_forward(torch.nn.Module(), q, k, v, block_mask, scaling=0.25,
+        out, _ = attention.sink_flex_attention_forward(torch.nn.Module(), q, k, v, block_mask, scaling=0.25,
                                                        s_aux=sinks)
     ref = reference_attention(q, k, v, reference_visible(300, 300, window=50), sinks, scale=0.25).transpose(1, 2)
     torch.testing.assert_close(out, ref, atol=1e-6, rtol=0)  # the sink logit enters flex in fp32

@@ -12,8 +12,7 @@ from test_sink_flex_kernels import CASES, D, _Module, _padding
 from test_sink_flex_models import _batch, _pair
 from transformers.models.gpt_oss.modeling_gpt_oss import eager_attention_forward as gpt_oss_eager
 
-from modeling_sinkmoe import flex_cuda, sink_flex
-from modeling_sinkmoe.masks import SinkFlexMask
+from modeling_sinkmoe.sink_flex import SinkFlexMask, attention, flex_cuda
 
 pytestmark = pytest.mark.cuda
 CUDA = "cuda"
@@ -38,7 +37,7 @@ def _case(case, dtype=torch.float32):
 def test_compiled_flex_forward_backward_matches_reference(case):
     (q, k, v, sinks), mask, visible = _case(case)
     module = _Module(q.shape[1], k.shape[1])
-    out, _ = sink_flex.sink_flex_attention_forward(module, q, k, v, mask, scaling=D**-0.5, s_aux=sinks)
+    out, _ = attention.sink_flex_attention_forward(module, q, k, v, mask, scaling=D**-0.5, s_aux=sinks)
     ref = reference_attention(q, k, v, visible, sinks).transpose(1, 2)
     rows = visible.any(-1, keepdim=True).transpose(1, 2)
     torch.testing.assert_close(out.double() * rows, ref * rows, atol=1e-4, rtol=0)
@@ -59,29 +58,28 @@ def test_compiled_flex_bf16_no_worse_than_eager_bf16():
     additive = torch.zeros(visible.shape, device=CUDA, dtype=torch.bfloat16).masked_fill(~visible, -1e30)
     with torch.no_grad():
         eager, _ = gpt_oss_eager(module, q, k, v, additive, scaling=D**-0.5)
-    ours, _ = sink_flex.sink_flex_attention_forward(module, q, k, v, mask, scaling=D**-0.5, s_aux=sinks)
+    ours, _ = attention.sink_flex_attention_forward(module, q, k, v, mask, scaling=D**-0.5, s_aux=sinks)
     err_e = ((eager.double() - ref) * rows).abs().max()
     err_o = ((ours.double() - ref) * rows).abs().max()
     assert err_o <= 1.0 * err_e, (err_o, err_e)
 
 
 def test_tables_broadcast_and_cached_across_layers_steps_and_padded_batches(monkeypatch):
-    flex_cuda._CACHE.clear()
-    builds = []
-    real = flex_cuda._build_tables
-    monkeypatch.setattr(flex_cuda, "_build_tables", lambda *a: builds.append(1) or real(*a))
+    flex_cuda.TABLES.clear()
+    builds = lambda: flex_cuda.TABLES.builds - start  # noqa: E731
+    start = flex_cuda.TABLES.builds
     eager, ours = _pair("gpt_oss")
     ours.to(CUDA)
     ids = torch.randint(0, 128, (2, 300), device=CUDA)
     for _ in range(2):  # two training steps, two layer types, no padding
         ours(input_ids=ids, labels=ids).loss.backward()
-    assert len(builds) == 2
+    assert builds() == 2
     attn = torch.ones_like(ids)
     for left in (140, 7):  # two padded batches of one length: tables built for the first only
         attn[1] = 1
         attn[1, :left] = 0
         ours(input_ids=ids, attention_mask=attn, labels=ids).loss.backward()
-    assert len(builds) == 4 and all(t[0].shape[:2] == (1, 1) for t in flex_cuda._CACHE.values())
+    assert builds() == 4 and all(t[0].shape[:2] == (1, 1) for t in flex_cuda.TABLES.values())
 
 
 def test_gqa_reaches_flex_without_repeated_kv(monkeypatch):
@@ -98,7 +96,7 @@ def test_gqa_reaches_flex_without_repeated_kv(monkeypatch):
 def test_rl_sequence_never_runs_flex_uncompiled_and_graphs_stay_bounded():
     """The CPU emulation's call sequence on the GPU with Inductor: no uncompiled-flex warning, and exactly the graphs
     the emulation predicts: at least its dynamo graphs, at most those split by Inductor's ``q_len < 128`` guard (the
-    only guard Inductor adds while lowering, see modeling_sinkmoe.flex_cuda)."""
+    only guard Inductor adds while lowering, see modeling_sinkmoe.sink_flex.flex_cuda)."""
     import warnings
 
     import torch.nn.attention.flex_attention as torch_flex
@@ -146,8 +144,8 @@ def test_one_rounding_bf16_output_is_the_rounding_floor():
     module = _Module(8, 2)
     rows = visible.any(-1, keepdim=True).transpose(1, 2)
     with torch.no_grad():
-        ours, _ = sink_flex.sink_flex_attention_forward(module, q, k, v, mask, scaling=D**-0.5, s_aux=sinks)
-        plain, _ = sink_flex.sink_flex_attention_forward(module, q, k, v, mask, scaling=D**-0.5, s_aux=None)
+        ours, _ = attention.sink_flex_attention_forward(module, q, k, v, mask, scaling=D**-0.5, s_aux=sinks)
+        plain, _ = attention.sink_flex_attention_forward(module, q, k, v, mask, scaling=D**-0.5, s_aux=None)
         ref = reference_attention(q, k, v, visible, sinks).transpose(1, 2)
         kd = k.double().repeat_interleave(4, 1)
         scores = (q.double() @ kd.transpose(-1, -2) * D**-0.5).masked_fill(~visible, float("-inf"))
@@ -181,8 +179,8 @@ def test_models_on_cuda_match_eager(arch):
 @pytest.mark.parametrize("arch", ["sinkmoe", "gpt_oss"])
 def test_generate_on_cuda_matches_eager_and_uses_decode_path(arch, monkeypatch):
     calls = []
-    real = sink_flex.blockwise_attention
-    monkeypatch.setattr(sink_flex, "blockwise_attention", lambda q, *a: calls.append(q.shape[2]) or real(q, *a))
+    real = attention.blockwise_attention
+    monkeypatch.setattr(attention, "blockwise_attention", lambda q, *a: calls.append(q.shape[2]) or real(q, *a))
     eager, ours = _pair(arch)
     eager.to(CUDA).eval()
     ours.to(CUDA).eval()
@@ -195,7 +193,7 @@ def test_generate_on_cuda_matches_eager_and_uses_decode_path(arch, monkeypatch):
 
 def test_eager_tensor_mask_on_cuda_falls_back_exactly():
     (q, k, v, sinks), _, visible = _case((2, 4, 2, 200, 200, 30, 0, 9))
-    out, _ = sink_flex.sink_flex_attention_forward(_Module(4, 2), q, k, v, visible, s_aux=sinks)
+    out, _ = attention.sink_flex_attention_forward(_Module(4, 2), q, k, v, visible, s_aux=sinks)
     ref = reference_attention(q, k, v, visible, sinks).transpose(1, 2)
     rows = visible.any(-1, keepdim=True).transpose(1, 2)
     torch.testing.assert_close(out.double() * rows, ref * rows, atol=1e-4, rtol=0)

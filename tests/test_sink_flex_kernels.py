@@ -6,9 +6,7 @@ import torch
 from sink_reference import reference_attention, reference_visible
 from transformers.models.gpt_oss.modeling_gpt_oss import eager_attention_forward as gpt_oss_eager
 
-from modeling_sinkmoe import blockwise, flex_cuda
-from modeling_sinkmoe.masks import SinkFlexMask
-from modeling_sinkmoe.sink_flex import sink_flex_attention_forward, sink_rescale
+from modeling_sinkmoe.sink_flex import SinkFlexMask, blockwise, flex_cuda, sink_flex_attention_forward, sink_rescale
 
 pytestmark = pytest.mark.filterwarnings("ignore:flex_attention called without torch.compile")
 
@@ -257,15 +255,15 @@ PLAIN_CAUSAL = [(1, 4, 4, 300, 0), (2, 4, 2, 300, 0), (2, 8, 2, 129, 70), (2, 4,
 def test_sinks_on_the_cpu_flash_kernel_match_the_reference_with_every_gradient(case, monkeypatch):
     """Plain causal with sinks, fp32, CPU: the flash kernel plus the lse rescale (not blockwise), equal to the fp64
     reference on every real query, and so are the q, k, v and sink gradients."""
-    from modeling_sinkmoe import sink_flex
+    from modeling_sinkmoe.sink_flex import attention, sdpa
 
     b, h, hkv, s, left = case
     q, k, v, sinks = _inputs(b, h, hkv, s, s, seed=5)
     mask, visible = _mask_for(b, s, s, None, 0, _padding(b, s, left))
     flash = []
-    monkeypatch.setattr(sink_flex, "blockwise_attention", None)  # must not run
-    real = sink_flex._FlashSinksCPU.apply
-    monkeypatch.setattr(sink_flex._FlashSinksCPU, "apply", lambda *a: flash.append(a[0].shape) or real(*a))
+    monkeypatch.setattr(attention, "blockwise_attention", None)  # must not run
+    real = sdpa.FlashSinksCPU.apply
+    monkeypatch.setattr(sdpa.FlashSinksCPU, "apply", lambda *a: flash.append(a[0].shape) or real(*a))
     scale = 0.7 * D**-0.5  # not the default: a kernel that ignored it would show
     out, _ = sink_flex_attention_forward(_Module(h, hkv), q, k, v, mask, scaling=scale, s_aux=sinks)
     assert len(flash) == (1 if not left else b)  # one call, or one per row over its real tokens
@@ -299,7 +297,7 @@ KERNEL_CHOICE = {
 
 @pytest.mark.parametrize("kind", KERNEL_CHOICE)
 def test_which_kernel_each_mask_kind_takes_on_cpu(kind, monkeypatch):
-    from modeling_sinkmoe import sink_flex
+    from modeling_sinkmoe.sink_flex import attention, sdpa
 
     (window, prefix, left, queries), with_sinks, dtype, expected = KERNEL_CHOICE[kind]
     ran = []
@@ -307,8 +305,8 @@ def test_which_kernel_each_mask_kind_takes_on_cpu(kind, monkeypatch):
     def spy(name, fn):
         return lambda *a, **kw: ran.append(name) or fn(*a, **kw)
 
-    monkeypatch.setattr(sink_flex, "blockwise_attention", spy("blockwise", sink_flex.blockwise_attention))
-    monkeypatch.setattr(sink_flex._FlashSinksCPU, "apply", spy("flash+sinks", sink_flex._FlashSinksCPU.apply))
+    monkeypatch.setattr(attention, "blockwise_attention", spy("blockwise", attention.blockwise_attention))
+    monkeypatch.setattr(sdpa.FlashSinksCPU, "apply", spy("flash+sinks", sdpa.FlashSinksCPU.apply))
     monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention",
                         spy("sdpa", torch.nn.functional.scaled_dot_product_attention))
     q, k, v, sinks = _inputs(2, 4, 2, queries, 300, dtype=dtype)

@@ -15,7 +15,8 @@ from transformers import (
     Qwen3MoeConfig,
 )
 
-from modeling_sinkmoe import SinkMoeConfig, blockwise
+from modeling_sinkmoe import SinkMoeConfig
+from modeling_sinkmoe.sink_flex import blockwise
 
 pytestmark = pytest.mark.filterwarnings("ignore:flex_attention called without torch.compile")
 
@@ -121,7 +122,7 @@ def test_models_without_sinks_hand_plain_causal_masks_to_fused_sdpa(padding, mon
     """No sinks and causal attention over each row's contiguous real tokens: PyTorch's fused SDPA runs (per row when
     padded) instead of the blockwise kernel, still equal to eager on every real token, loss and gradient. A hole in a
     row's real tokens is not plain causal: blockwise runs."""
-    from modeling_sinkmoe import sink_flex
+    from modeling_sinkmoe.sink_flex import attention
 
     used = {"sdpa": 0, "blockwise": 0}
 
@@ -133,7 +134,7 @@ def test_models_without_sinks_hand_plain_causal_masks_to_fused_sdpa(padding, mon
 
     monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention",
                         counting("sdpa", torch.nn.functional.scaled_dot_product_attention))
-    monkeypatch.setattr(sink_flex, "blockwise_attention", counting("blockwise", sink_flex.blockwise_attention))
+    monkeypatch.setattr(attention, "blockwise_attention", counting("blockwise", attention.blockwise_attention))
     eager, ours = _pair("qwen3")
     ids = torch.randint(0, 128, (2, 37), generator=torch.Generator().manual_seed(3))
     attn = torch.ones_like(ids)

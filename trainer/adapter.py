@@ -28,13 +28,13 @@ from __future__ import annotations
 import contextlib
 import logging
 import warnings
+from functools import partial
 from typing import Any
 
 import torch
 import trl
 
-from modeling_sinkmoe.masks import prefix_tree_block_mask
-from trainer.packing import TREE_ATTENTION, Row, RowOutput
+from trainer.packing import PackedForward, Row, global_max
 
 TRL_VERSION = "1.16"
 if not trl.__version__.startswith(TRL_VERSION + "."):
@@ -57,7 +57,7 @@ class GRPOHooks:
         chunks of `batch_size` otherwise (packed rows are the chunks then). Multimodal inputs stay padded."""
         packer = getattr(self, "update_packer", None)
         if packer is not None and all(v is None for v in multimodal.values()):
-            forward = PackedForward(self, model, compute_entropy, compute_aux_loss)
+            forward = packed_forward(self, model, compute_entropy, compute_aux_loss)
             out = packer.logps(forward, input_ids, attention_mask, logits_to_keep)
             if out is not None:
                 return out
@@ -82,7 +82,7 @@ class SFTHooks:
             return super().compute_loss(model, inputs, return_outputs=return_outputs,
                                         num_items_in_batch=num_items_in_batch)
         input_ids, labels = inputs["input_ids"], inputs["labels"]
-        forward = PackedForward(self, model, entropy=False, router_logits=self.aux_loss_enabled)
+        forward = packed_forward(self, model, entropy=False, router_logits=self.aux_loss_enabled)
         out = packer.logps(forward, input_ids, inputs["attention_mask"], input_ids.shape[1])
         if out is None:
             return super().compute_loss(model, inputs, return_outputs=False, num_items_in_batch=num_items_in_batch)
@@ -102,71 +102,21 @@ class SFTHooks:
         return loss
 
 
-class PackedForward:
-    """One packed row `[1, L]` through TRL's fused LM head (temperature, fp32 head cast): `RowOutput(log_probs
-    [1, L - 1], entropy, router logits per layer)`. With a prefix-tree attention (`tree`) the row's mask goes in as
-    BlockMasks, one per layer type (which the model's mask builders pass through as prebuilt); otherwise the model
-    gets position ids only and derives its document mask from them."""
+def packed_forward(trainer, model, entropy: bool, router_logits: bool) -> PackedForward:
+    """`trainer.packing.PackedForward` for `model`, its rows run through TRL's fused LM head (temperature, fp32 head
+    cast) under the trainer's autocast: `model(..., labels=..., fused_lm_head=True)` -> `.log_probs`, `.entropy`."""
+    accelerator = trainer.accelerator
+    unwrapped = accelerator.unwrap_model(model)
+    causal_lm = unwrapped.get_base_model() if hasattr(unwrapped, "get_base_model") else unwrapped
+    fp32 = next(causal_lm.parameters()).dtype == torch.float32 and accelerator.mixed_precision == "no"
 
-    def __init__(self, trainer, model, entropy: bool, router_logits: bool):
-        self.trainer, self.model, self.entropy, self.router_logits = trainer, model, entropy, router_logits
-        unwrapped = trainer.accelerator.unwrap_model(model)
-        self.causal_lm = unwrapped.get_base_model() if hasattr(unwrapped, "get_base_model") else unwrapped
-        self.key, self.module = id(self.causal_lm), self.causal_lm
-        self.config = self.causal_lm.config.get_text_config()
-        self.attn_implementation = self.causal_lm.config._attn_implementation
-        dtype = next(self.causal_lm.parameters()).dtype
-        self.fp32 = dtype == torch.float32 and trainer.accelerator.mixed_precision == "no"
-        self.layer_types = self._layer_types(self.config)
-        self.tree = self.attn_implementation in TREE_ATTENTION and self.layer_types is not None
+    def fused_head(row: Row, **kwargs) -> tuple[torch.Tensor, torch.Tensor | None]:
+        with accelerator.autocast():
+            out = model(input_ids=row.input_ids, position_ids=row.position_ids, labels=row.labels,
+                        fused_lm_head=True, **kwargs)
+        return out.log_probs, out.entropy
 
-    @staticmethod
-    def _layer_types(config) -> set[str] | None:
-        """The attention layer types a mask must be given for, or None when we cannot tell (a sliding window with
-        no `layer_types`, or other kinds of layers): those models keep the position-derived document mask."""
-        types = getattr(config, "layer_types", None)
-        if types is None:
-            return None if getattr(config, "sliding_window", None) else {"full_attention"}
-        types = set(types)
-        return types if types <= {"full_attention", "sliding_attention"} else None
-
-    def masks(self, row: Row):
-        """The row's prefix-tree BlockMask (models with full attention only) or one per layer type."""
-        position = row.position_ids[0]
-        built = {"full_attention": prefix_tree_block_mask(position, row.reach, None, 0)}
-        if "sliding_attention" in self.layer_types:
-            prefix = int(getattr(self.config, "visible_prefix_length", 0) or 0)
-            built["sliding_attention"] = prefix_tree_block_mask(position, row.reach, self.config.sliding_window,
-                                                                prefix)
-            return built
-        return built["full_attention"]
-
-    def __call__(self, row: Row) -> RowOutput:
-        captured, hooks = [], []
-        backbone = self.causal_lm.base_model
-        if self.router_logits:  # the fused head keeps only its own (per-row) aux loss; the packer needs the logits
-            hooks.append(backbone.register_forward_hook(lambda module, args, out: captured.append(out.router_logits)))
-        if self.tree:  # given to the backbone only: TRL's fused head would read a mask it is passed as padding
-            masks = self.masks(row)
-            hooks.append(backbone.register_forward_pre_hook(
-                lambda module, args, kwargs: (args, {**kwargs, "attention_mask": masks}), with_kwargs=True))
-        kwargs = {"output_router_logits": True} if self.router_logits else {}
-        try:
-            with self.trainer.accelerator.autocast():
-                out = self.model(input_ids=row.input_ids, position_ids=row.position_ids, labels=row.labels,
-                                 fused_lm_head=True, **kwargs)
-        finally:
-            for hook in hooks:
-                hook.remove()
-        return RowOutput(out.log_probs, out.entropy if self.entropy else None, captured[-1] if captured else None)
-
-    def global_max(self, values: list[int]) -> list[int]:
-        """Element-wise max over processes (every process calls it at the same point)."""
-        accelerator = self.trainer.accelerator
-        if accelerator.num_processes == 1:
-            return list(values)
-        local = torch.tensor([values], device=accelerator.device)
-        return accelerator.gather(local).amax(0).tolist()
+    return PackedForward(causal_lm, fused_head, entropy, router_logits, fp32, partial(global_max, accelerator))
 
 
 def current_rows(trainer) -> list[dict[str, Any]]:

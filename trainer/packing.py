@@ -26,11 +26,12 @@ On CPU the backward hands glibc's free heap pages back to the OS at each decoder
 Shared prefixes: with an attention that takes a prefix-tree mask (`TREE_ATTENTION`: sink_flex), episodes that
 share a prefix (a group's reset prompt; in tau2, every task's policy prompt) are laid out as one prefix tree
 (`lay_out`): the shared tokens appear once, each branch continues with the positions its episode has, and the mask
-(`modeling_sinkmoe.masks.prefix_tree_mask`) lets every token see exactly its own episode's earlier tokens. A node
+(`modeling_sinkmoe.sink_flex.masks.prefix_tree_mask`) lets every token see exactly its own episode's earlier tokens. A node
 with several continuations hands its last token to each child, so that each child's first output scores that
 child's next token. The load-balancing loss weights each token by the number of episodes through it.
 
-This module plans rows and moves tensors; calling the model is `trainer.adapter.PackedForward`'s job.
+This module plans rows, builds their masks and moves tensors (`PackedForward` calls the model on a row); the call into
+TRL's fused LM head is `trainer.adapter.packed_forward`'s.
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ import torch
 from transformers.modeling_layers import GradientCheckpointingLayer
 from transformers.models.mixtral.modeling_mixtral import load_balancing_loss_func
 
-from modeling_sinkmoe.masks import real_spans
+from modeling_sinkmoe.sink_flex import prefix_tree_block_mask, real_spans, visible_prefix_length
 
 logger = logging.getLogger(__name__)
 
@@ -322,10 +323,75 @@ class RowOutput:
     router_logits: tuple[torch.Tensor, ...] | None
 
 
+class PackedForward:
+    """One packed row `[1, L]` through the model's fused LM head (`fused_head(row, **kwargs) -> (log_probs [1, L - 1],
+    entropy)`, built by `trainer.adapter.packed_forward`): `RowOutput` with the router logits per layer when asked.
+    With a prefix-tree attention (`tree`) the row's mask goes to the backbone as BlockMasks, one per layer type
+    (which the model's mask builders pass through as prebuilt); otherwise the model gets position ids only and
+    derives its document mask from them."""
+
+    def __init__(self, causal_lm, fused_head, entropy: bool, router_logits: bool, fp32: bool, global_max):
+        self.causal_lm, self.fused_head, self.entropy, self.router_logits = causal_lm, fused_head, entropy, router_logits
+        self.fp32, self._global_max = fp32, global_max
+        self.key, self.module = id(causal_lm), causal_lm
+        self.config = causal_lm.config.get_text_config()
+        self.attn_implementation = causal_lm.config._attn_implementation
+        self.layer_types = self._layer_types(self.config)
+        self.tree = self.attn_implementation in TREE_ATTENTION and self.layer_types is not None
+
+    @staticmethod
+    def _layer_types(config) -> set[str] | None:
+        """The attention layer types a mask must be given for, or None when we cannot tell (a sliding window with
+        no `layer_types`, or other kinds of layers): those models keep the position-derived document mask."""
+        types = getattr(config, "layer_types", None)
+        if types is None:
+            return None if getattr(config, "sliding_window", None) else {"full_attention"}
+        types = set(types)
+        return types if types <= {"full_attention", "sliding_attention"} else None
+
+    def masks(self, row: Row):
+        """The row's prefix-tree BlockMask (models with full attention only) or one per layer type."""
+        position = row.position_ids[0]
+        built = {"full_attention": prefix_tree_block_mask(position, row.reach, None, 0)}
+        if "sliding_attention" in self.layer_types:
+            built["sliding_attention"] = prefix_tree_block_mask(position, row.reach, self.config.sliding_window,
+                                                                visible_prefix_length(self.config))
+            return built
+        return built["full_attention"]
+
+    def __call__(self, row: Row) -> RowOutput:
+        captured, hooks = [], []
+        backbone = self.causal_lm.base_model
+        if self.router_logits:  # the fused head keeps only its own (per-row) aux loss; the packer needs the logits
+            hooks.append(backbone.register_forward_hook(lambda module, args, out: captured.append(out.router_logits)))
+        if self.tree:  # given to the backbone only: TRL's fused head would read a mask it is passed as padding
+            masks = self.masks(row)
+            hooks.append(backbone.register_forward_pre_hook(
+                lambda module, args, kwargs: (args, {**kwargs, "attention_mask": masks}), with_kwargs=True))
+        try:
+            log_probs, entropy = self.fused_head(row, **({"output_router_logits": True} if self.router_logits else {}))
+        finally:
+            for hook in hooks:
+                hook.remove()
+        return RowOutput(log_probs, entropy if self.entropy else None, captured[-1] if captured else None)
+
+    def global_max(self, values: list[int]) -> list[int]:
+        """Element-wise max over processes (every process calls it at the same point)."""
+        return self._global_max(values)
+
+
+def global_max(accelerator, values: list[int]) -> list[int]:
+    """Element-wise max of `values` over the processes of `accelerator`."""
+    if accelerator.num_processes == 1:
+        return list(values)
+    local = torch.tensor([values], device=accelerator.device)
+    return accelerator.gather(local).amax(0).tolist()
+
+
 class UpdatePacker:
     """Packs the logprob passes of a trainer; keeps its one-time decisions (probe results) and log lines.
 
-    `forward` objects (see `trainer.adapter.PackedForward`) provide: `__call__(input_ids, position_ids, labels)
+    `forward` objects (`PackedForward`) provide: `__call__(input_ids, position_ids, labels)
     -> RowOutput`, `key` (one per model), `module` (the causal LM), `attn_implementation`, `fp32`, `config` (the
     text config), `entropy` / `router_logits` (what TRL asked for) and `global_max(values)` (element-wise max over
     processes).

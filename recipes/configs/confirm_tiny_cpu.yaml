@@ -5,7 +5,7 @@
 # (exchange), 89 (return), 83 (return); two writes: 96 (address + items), 99 (two exchanges), 107 (two exchanges).
 # The warm start is SFT-ed on one expert episode of each (configs/sft_confirm_tiny_cpu.yaml). README: "Pre-registered
 # confirmation".
-#     python recipes/learning_study.py --config recipes/configs/confirm_tiny_cpu.yaml --episodes 96 ...
+#     python benchmarks/learning_study.py --config recipes/configs/confirm_tiny_cpu.yaml --episodes 96 ...
 model_name_or_path: null            # null = the result of warm_start_config (cache folder)
 warm_start_config: sft_confirm_tiny_cpu.yaml
 attn_implementation: sink_flex

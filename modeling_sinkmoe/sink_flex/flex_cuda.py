@@ -13,7 +13,7 @@ Three ideas keep the CUDA path fused, exact and free of recompiles:
   Padded and unpadded batches, sliding and full layers therefore trace to the same graph, and lengths are dynamic
   (``dynamic=True``, duck sizing off so that, e.g., batch 2 and 2 KV heads are not tied).
 * **Block tables are cached by shape.** The ``[1, 1, ...]`` (batch/head-broadcast) tables come from
-  :func:`modeling_sinkmoe.masks.block_structure` and are cached process-wide by lengths, offsets, window, prefix,
+  :func:`.blocks.tile_kinds` and are cached process-wide by lengths, offsets, window, prefix,
   sink and a "maybe padded" flag: a padded batch demotes fully visible tiles to partial (the mask_mod then applies
   the per-row interval), so it reuses the tables of the next padded batch of the same length instead of rebuilding.
 
@@ -21,29 +21,33 @@ What stays outside the single structure, each a known variant: unrecognized mask
 (packed sequences, custom overlays) and padding with holes are AND-ed in as an ``extra`` mask_mod; user-supplied
 BlockMasks bring their own tables and block sizes (``(q_block, kv_block)``, not necessarily square).
 
-The graphs of the region. It is process-wide, so every model in the process adds to one count; each factor below
-is something dynamo or Inductor specializes on:
+The graphs of the region. It is process-wide, so every model in the process adds to one count. :class:`GraphKey`
+(:func:`graph_key`) names what a graph is keyed by, in one place, which the emulated-compile test reads too:
 
 * grad mode x ``requires_grad`` of q/k/v/sinks: a trained model gives 2 (training; ``no_grad`` rollout and scoring,
   where only the sink parameter requires grad), a frozen reference model 1 more (nothing requires grad).
   Non-reentrant gradient checkpointing recomputes with the training pattern and adds none. Fixed per model, so a
   factor of 1 each: dtype, device, head counts (``enable_gqa``), ``scale``, the q/k/v stride layout.
 * batch 1 vs batch > 1 (dynamo's 0/1 size specialization): 2.
-* lengths, through block counts: dynamo specializes ``n_q == 1`` (q_len <= 128) and ``n_kv == 1`` (kv_len + sink
-  slot <= 128). Keys include the queries, so ``n_kv == 1`` implies ``n_q == 1``, but with a KV cache ``n_q == 1``
-  comes with either ``n_kv`` (a 40-token turn after a 150-token prompt: n_kv 2 on full layers, n_kv 1 on a sliding
-  cache of window 8, whose layer keeps 7 + 40 keys). Inductor adds the guard ``q_len < 128`` (flex-decoding or the
-  flex kernel), which splits ``n_q == 1``. Classes: {q_len < 128, n_kv 1}, {q_len < 128, n_kv > 1},
-  {q_len = 128, n_kv 1 (only without a sink)}, {q_len = 128, n_kv > 1}, {q_len > 128}: at most 5, 4 with sinks.
+* lengths, through sizes dynamo specializes at 1: ``q_len == 1`` (a decode step, which reaches flex only when the
+  kernel is forced: ``auto`` decodes on the blockwise kernel), and the block counts ``n_q == 1`` (q_len <= 128) and
+  ``n_kv == 1`` (kv_len + sink slot <= 128). Keys include the queries, so ``n_kv == 1`` implies ``n_q == 1``, but
+  with a KV cache ``n_q == 1`` comes with either ``n_kv`` (a 40-token turn after a 150-token prompt: n_kv 2 on full
+  layers, n_kv 1 on a sliding cache of window 8, whose layer keeps 7 + 40 keys). Inductor adds the guard
+  ``q_len < 128`` (:func:`inductor_split`: flex-decoding or the flex kernel), which splits ``n_q == 1``. Classes:
+  {q_len 1, n_kv 1}, {q_len 1, n_kv > 1}, {1 < q_len < 128, n_kv 1}, {1 < q_len < 128, n_kv > 1},
+  {q_len = 128, n_kv 1 (only without a sink)}, {q_len = 128, n_kv > 1}, {q_len > 128}: at most 7, 6 with sinks,
+  4 without forced decoding.
 * the overlay: none (analytic; padding as per-row intervals), holes in the padding (code ``real_key``), and for each
   structure of unrecognized transformers mask function (dynamo guards the nested functions, so packed sequences on
-  sliding and on full layers are two structures) up to four: the function itself, with holes (``both``), with
+  sliding and on full layers are two structures) up to four: the function itself, with holes (``and_mask``), with
   offsets (``shifted``: a cached continuation), with offsets and holes. Without packing 2; packed sequences on both
   layer types add 2 x 4.
 
-So a typical RL run (one policy plus a frozen reference, sinks, no packing) has at most 3 x 2 x 4 x 2 = 48 graphs;
-with packed batches (padding-free, uncached in practice: overlays analytic, holes, packed x 2 layer types) 96; every
-combination at once would be 3 x 2 x 4 x 10 = 240. :data:`MAX_GRAPHS` = 128 covers the practical maximum with a
+So a typical RL run (one policy plus a frozen reference, sinks, no packing, ``auto`` kernel) has at most
+3 x 2 x 4 x 2 = 48 graphs; with packed batches (padding-free, uncached in practice: overlays analytic, holes, packed
+x 2 layer types) 96; forced flex decoding adds at most 3 x 2 x 2 x 2 = 24 more; every combination at once would be
+3 x 2 x 6 x 10 = 360. :data:`MAX_GRAPHS` = 128 covers the practical maximum with a
 third to spare. The goal is "never dense", not "few graphs": a graph costs one compile (seconds to a minute for
 flex forward + backward) and a guard check per call (microseconds), a dense fallback costs S x S memory; so the limit
 is a backstop against an unbounded pattern (e.g. a per-call closure), well below dynamo's global
@@ -75,17 +79,22 @@ from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
-from torch.nn.attention.flex_attention import BlockMask, _ordered_to_dense, flex_attention
+from torch.nn.attention.flex_attention import BlockMask, flex_attention
 
-from .masks import MaskMod, SinkFlexMask
+from . import blocks
+from .masks import MaskMod, SinkFlexMask, and_masks, data_mask, padding_mask, real_key_spans
+
+__all__ = [
+    "COMPILE_BACKEND", "FLEX_BLOCK", "MAX_GRAPHS", "TABLES", "FlexInputs", "FlexNotCompiledError", "GraphKey",
+    "TableCache", "block_mask", "check_lengths", "compiled", "compiled_graph_count", "flex_inputs",
+    "flex_sink_attention", "graph_key", "inductor_split", "inputs_from_block_mask", "run_compiled", "with_sink_slot",
+]
 
 FLEX_BLOCK = 128  # FlexAttention's default sparse block size
 NO_WINDOW = 1 << 30  # "window" of full layers: larger than any position
 UNCONSTRAINED_Q_OFFSET = 1 << 29  # with NO_WINDOW: causal AND window hold everywhere (user BlockMasks)
 MAX_GRAPHS = 128  # recompile limit of the compiled region: the known set above is at most 96 in practice
 COMPILE_BACKEND = "inductor"  # tests count graphs with the same front end and a counting backend
-_CACHE: OrderedDict[tuple, tuple[torch.Tensor, ...]] = OrderedDict()
-_CACHE_SIZE = 64
 
 
 class FlexNotCompiledError(RuntimeError):
@@ -102,85 +111,38 @@ class FlexInputs(NamedTuple):
     block: tuple[int, int]  # (q_block, kv_block) of the tables
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Block tables
+class TableCache:
+    """Block tables by mask shape, process-wide, least recently used out first: every layer, step and padded batch
+    of one shape shares them. ``builds`` counts the tables built (not served from the cache)."""
+
+    def __init__(self, size: int = 64):
+        self.size, self.builds, self._tables = size, 0, OrderedDict()
+
+    def get(self, mask: SinkFlexMask, device, sink: bool, block: int) -> tuple[torch.Tensor, ...]:
+        demote = mask.padding is not None or mask.extra is not None
+        key = (mask.q_len, mask.kv_len, mask.q_offset, mask.kv_offset, mask.window, mask.prefix, sink, demote, block,
+               str(device))
+        if key in self._tables:
+            self._tables.move_to_end(key)
+            return self._tables[key]
+        partial, full = blocks.tile_kinds(mask, sink, demote, block)
+        self._tables[key] = tables = tuple(t.to(device) for t in blocks.flex_tables(partial[None, None], full[None, None]))
+        self.builds += 1
+        if len(self._tables) > self.size:
+            self._tables.popitem(last=False)
+        return tables
+
+    def values(self):
+        return self._tables.values()
+
+    def __len__(self) -> int:
+        return len(self._tables)
+
+    def clear(self) -> None:
+        self._tables.clear()
 
 
-def _ordered(dense: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Block-level dense [B, H, n, m] bool -> (num_blocks [B, H, n], indices [B, H, n, m]), visible first."""
-    num = dense.sum(-1, dtype=torch.int32)
-    idx = torch.argsort((~dense).to(torch.int32), dim=-1, stable=True).to(torch.int32)
-    return num, idx
-
-
-def tables_from_dense(partial: torch.Tensor, full: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """The 8 BlockMask tables (kv-major for the forward, q-major for the backward) from [B, H, nq, nk] bools."""
-    kv_num, kv_idx = _ordered(partial)
-    full_num, full_idx = _ordered(full)
-    q_num, q_idx = _ordered(partial.transpose(-1, -2))
-    full_q_num, full_q_idx = _ordered(full.transpose(-1, -2))
-    return kv_num, kv_idx, full_num, full_idx, q_num, q_idx, full_q_num, full_q_idx
-
-
-def tile_kinds(mask: SinkFlexMask, sink: bool, demote: bool, block: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(partial, full)`` [nq, nk] bool over the keys plus the sink slot: which tiles flex visits with the mask_mod
-    and which it visits without it. ``demote`` (padding or an extra mask_mod) makes every visited tile partial."""
-    any_vis, all_vis = mask.block_structure(block, block)
-    kv_total = mask.kv_len + int(sink)
-    n_kv = -(-kv_total // block)
-    if n_kv > any_vis.shape[1]:  # the sink slot opens a new key block
-        any_vis = torch.nn.functional.pad(any_vis, (0, 1))
-        all_vis = torch.nn.functional.pad(all_vis, (0, 1))
-    if kv_total % block:  # ragged last key block: the kernel's bounds and the mask_mod handle it
-        all_vis[:, -1] = False
-    if sink:  # every query sees the sink; its block needs the mask_mod (it also holds padding slots or real keys)
-        any_vis[:, mask.kv_len // block] = True
-        all_vis[:, mask.kv_len // block] = False
-    if demote:
-        all_vis = torch.zeros_like(all_vis)
-    return any_vis & ~all_vis, all_vis
-
-
-def _build_tables(mask, device, sink, demote, block):
-    partial, full = tile_kinds(mask, sink, demote, block)
-    return tuple(t.to(device) for t in tables_from_dense(partial[None, None], full[None, None]))
-
-
-def block_tables(mask: SinkFlexMask, device, sink: bool, block: int = FLEX_BLOCK) -> tuple[torch.Tensor, ...]:
-    """Batch/head-broadcast tables, cached process-wide: every layer, step and padded batch of one shape shares them."""
-    demote = mask.padding is not None or mask.extra is not None
-    key = (mask.q_len, mask.kv_len, mask.q_offset, mask.kv_offset, mask.window, mask.prefix, sink, demote, block,
-           str(device))
-    if key in _CACHE:
-        _CACHE.move_to_end(key)
-        return _CACHE[key]
-    _CACHE[key] = tables = _build_tables(mask, device, sink, demote, block)
-    if len(_CACHE) > _CACHE_SIZE:
-        _CACHE.popitem(last=False)
-    return tables
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# Mask data
-
-
-def padding_rows(padding: torch.Tensor) -> torch.Tensor | None:
-    """``[B, 2]`` int32 ``[start, end)`` of the real keys of each row, or None if some row has holes."""
-    kv_len = padding.shape[1]
-    idx = torch.arange(kv_len, device=padding.device)
-    start = torch.where(padding, idx, kv_len).amin(-1)
-    end = torch.where(padding, idx + 1, 0).amax(-1)
-    contiguous = padding.sum(-1) == (end - start).clamp_min(0)
-    if not bool(contiguous.all()):  # one host sync per mask (i.e. per forward and layer type)
-        return None
-    return torch.stack([torch.minimum(start, end), end], -1).to(torch.int32)
-
-
-def _padding_tensor_mod(padding: torch.Tensor) -> MaskMod:
-    def real_key(b, h, q_idx, kv_idx):
-        return padding[b, kv_idx]
-
-    return real_key
+TABLES = TableCache()
 
 
 def flex_inputs(mask: SinkFlexMask, device, sink: bool, block: int = FLEX_BLOCK) -> FlexInputs:
@@ -191,10 +153,10 @@ def flex_inputs(mask: SinkFlexMask, device, sink: bool, block: int = FLEX_BLOCK)
         rows, extra = None, mask.extra
         if mask.padding is not None:
             padding = mask.padding.to(device)
-            rows = padding_rows(padding)
+            rows = real_key_spans(padding)  # one host sync per mask (i.e. per forward and layer type)
             if rows is None:  # holes: not an interval, so the exact per-key tensor joins as an extra mask_mod
-                hole_mod = _padding_tensor_mod(padding)
-                extra = hole_mod if extra is None else _and(extra, hole_mod)
+                hole_mod = padding_mask(padding)
+                extra = hole_mod if extra is None else and_masks(extra, hole_mod)
         if rows is None:
             rows = torch.tensor([[0, mask.kv_len]], dtype=torch.int32).expand(mask.batch_size, 2)
         window = NO_WINDOW if mask.window is None else mask.window
@@ -202,17 +164,10 @@ def flex_inputs(mask: SinkFlexMask, device, sink: bool, block: int = FLEX_BLOCK)
         values = [mask.q_offset, mask.kv_offset, window, mask.prefix, mask.q_len, mask.kv_len, sink_at]
         params = torch.tensor(values, dtype=torch.int32)
         mask.cache[key] = FlexInputs(
-            block_tables(mask, device, sink, block), params.to(device), rows.to(device).contiguous(), extra,
+            TABLES.get(mask, device, sink, block), params.to(device), rows.to(device, torch.int32).contiguous(), extra,
             (block, block),
         )
     return mask.cache[key]
-
-
-def _and(first: MaskMod, second: MaskMod) -> MaskMod:
-    def both(b, h, q_idx, kv_idx):
-        return first(b, h, q_idx, kv_idx) & second(b, h, q_idx, kv_idx)
-
-    return both
 
 
 def check_lengths(mask: SinkFlexMask | BlockMask, query: torch.Tensor, key: torch.Tensor) -> None:
@@ -238,13 +193,8 @@ def inputs_from_block_mask(block_mask: BlockMask, batch_size: int, sink: bool) -
     """A user BlockMask: its tables (plus the sink slot), its ``(q_block, kv_block)`` sizes and its mask_mod as the
     extra; no causal structure added. Lengths: see :func:`check_lengths`."""
     q_len, kv_len = block_mask.seq_lengths
-    partial = _ordered_to_dense(block_mask.kv_num_blocks, block_mask.kv_indices, block_mask.kv_indices.shape[-1])
-    if block_mask.full_kv_num_blocks is None:
-        full = torch.zeros_like(partial)
-    else:
-        full_idx = block_mask.full_kv_indices
-        full = _ordered_to_dense(block_mask.full_kv_num_blocks, full_idx, full_idx.shape[-1])
-    partial, full = partial.bool(), full.bool()
+    any_vis, full = blocks.block_mask_structure(block_mask)
+    partial = any_vis & ~full
     q_block, kv_block = (int(size) for size in block_mask.BLOCK_SIZE)
     if sink:
         n_kv = -(-(kv_len + 1) // kv_block)
@@ -257,28 +207,12 @@ def inputs_from_block_mask(block_mask: BlockMask, batch_size: int, sink: bool) -
                           dtype=torch.int32, device=device)
     rows = torch.tensor([[0, kv_len]], dtype=torch.int32, device=device).expand(batch_size, 2).contiguous()
     return FlexInputs(
-        tables_from_dense(partial & ~full, full), params, rows, block_mask.mask_mod, (q_block, kv_block)
+        blocks.flex_tables(partial & ~full, full), params, rows, block_mask.mask_mod, (q_block, kv_block)
     )
 
 
 # ----------------------------------------------------------------------------------------------------------------
 # The kernel call
-
-
-def _mask_mod(params: torch.Tensor, rows: torch.Tensor, extra: Callable | None) -> MaskMod:
-    """causal AND (window OR prefix) AND real key AND extra, or the sink slot; all bounds read from tensors."""
-
-    def sink_flex_mask(b, h, q_idx, kv_idx):
-        q_pos, kv_pos = q_idx + params[0], kv_idx + params[1]
-        visible = (kv_pos <= q_pos) & ((kv_pos > q_pos - params[2]) | (kv_pos < params[3]))
-        visible = visible & (kv_idx >= rows[b, 0]) & (kv_idx < rows[b, 1])
-        if extra is not None:  # kernels evaluate ragged tails and the sink slot too: keep its tensor reads in range
-            q_safe = torch.clamp(q_idx, max=params[4] - 1)
-            kv_safe = torch.clamp(kv_idx, max=params[5] - 1)
-            visible = visible & extra(b, h, q_safe, kv_safe)
-        return visible | (kv_idx == params[6])
-
-    return sink_flex_mask
 
 
 def _sink_score_mod(params: torch.Tensor, sinks: torch.Tensor) -> Callable:
@@ -312,7 +246,7 @@ def flex_sink_attention(query, key, value, inputs: FlexInputs, scale: float, sin
         (query.shape[2], key.shape[2]),
         *inputs.tables,
         BLOCK_SIZE=inputs.block,
-        mask_mod=_mask_mod(inputs.params, inputs.rows, inputs.extra),
+        mask_mod=data_mask(inputs.params, inputs.rows, inputs.extra),
     )
     return flex_attention(
         query, key, value, score_mod=score_mod, block_mask=block_mask, scale=scale,
@@ -325,7 +259,7 @@ def _compiled_region(query, key, value, inputs, scale, sinks):  # key/value from
         raise FlexNotCompiledError(
             "sink_flex: FlexAttention would run uncompiled on CUDA (dense S x S scores); refusing. Causes: "
             "torch.compiler.set_stance('force_eager'), TORCHDYNAMO_DISABLE, or a recompile limit; "
-            f"see modeling_sinkmoe.flex_cuda (at most {MAX_GRAPHS} graphs are expected)"
+            f"see modeling_sinkmoe.sink_flex.flex_cuda (at most {MAX_GRAPHS} graphs are expected)"
         )
     return flex_sink_attention(query, key, value, inputs, scale, sinks, slot_added=True)
 
@@ -350,9 +284,36 @@ def run_compiled(query, key, value, inputs: FlexInputs, scale: float, sinks):
     except torch._dynamo.exc.FailOnRecompileLimitHit as exc:
         raise FlexNotCompiledError(
             f"sink_flex: the compiled FlexAttention region exceeded {MAX_GRAPHS} graphs (a shape or mask pattern "
-            "outside the known set of modeling_sinkmoe.flex_cuda); running on would be uncompiled, i.e. dense. "
+            "outside the known set of modeling_sinkmoe.sink_flex.flex_cuda); running on would be uncompiled, i.e. dense. "
             "TORCH_LOGS=recompiles shows which guard failed"
         ) from exc
+
+
+class GraphKey(NamedTuple):
+    """One compiled graph of the region: everything dynamo specializes on that varies within a model's run (see the
+    module docstring). Two calls with equal keys share a graph; the emulated-compile test checks exactly that."""
+
+    grad_mode: bool
+    requires_grad: tuple[bool, bool, bool, bool]  # query, key, value, sinks
+    batch_one: bool  # dynamo's 0/1 size specialization of the batch ...
+    q_len_one: bool  # ... of the query length (a decode step on the forced flex kernel) ...
+    n_q_one: bool  # ... and of the block tables' query and key block counts
+    n_kv_one: bool
+    overlay: object  # code of the extra mask_mod (None: analytic), which dynamo guards
+
+
+def graph_key(query, key, value, inputs: FlexInputs, sinks) -> GraphKey:
+    """The :class:`GraphKey` of a call of :func:`run_compiled` with these arguments."""
+    grads = tuple(t is not None and t.requires_grad for t in (query, key, value, sinks))
+    overlay = None if inputs.extra is None else getattr(inputs.extra, "__code__", type(inputs.extra))
+    return GraphKey(torch.is_grad_enabled(), grads, query.shape[0] == 1, query.shape[2] == 1,
+                    inputs.tables[0].shape[-1] == 1, inputs.tables[1].shape[-1] == 1, overlay)
+
+
+def inductor_split(query) -> bool:
+    """Inductor's own guard while lowering (flex-decoding below 128 queries, the flex kernel above), which splits a
+    dynamo graph in two on CUDA; not visible to the emulated compile."""
+    return query.shape[2] < 128
 
 
 def compiled_graph_count() -> int:
@@ -364,5 +325,5 @@ def block_mask(mask: SinkFlexMask, device, sink: bool = False, block: int = FLEX
     """The BlockMask flex sees for ``mask`` (without the sink slot unless ``sink``), for callers outside the region."""
     inputs = flex_inputs(mask, device, sink, block)
     seq_lengths = (mask.q_len, mask.kv_len + int(sink))
-    mask_mod = _mask_mod(inputs.params, inputs.rows, inputs.extra)
+    mask_mod = data_mask(inputs.params, inputs.rows, inputs.extra)
     return BlockMask(seq_lengths, *inputs.tables, BLOCK_SIZE=(block, block), mask_mod=mask_mod)

@@ -1,7 +1,7 @@
 """Rollout speed with and without KV-cache reuse on retail-length episodes: wall time, tokens the model read, tokens/s.
 
-    python recipes/rollout_benchmark.py                                    # tiny SinkMoe, sink_flex, 4 tasks x 2
-    python recipes/rollout_benchmark.py --model_name_or_path smollm2 --task_ids 66 --reply_tokens 32   # ~14 min
+    python benchmarks/rollout_benchmark.py                                    # tiny SinkMoe, sink_flex, 4 tasks x 2
+    python benchmarks/rollout_benchmark.py --model_name_or_path smollm2 --task_ids 66 --reply_tokens 32   # ~14 min
 
 Episodes are scripted so that both modes do the same work: the observations (the ~7K-token reset prompt, tool
 results, user replies) are those of tau2's expert (`envs.OracleAgent` + the scripted user) recorded through our env
@@ -20,6 +20,7 @@ import copy
 import json
 import os
 import platform
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -29,7 +30,8 @@ from pathlib import Path
 os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-import recipe_utils as ru  # noqa: E402  (the recipes folder is on sys.path when a recipe runs)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))  # the recipes' shared code
+import recipe_utils as ru  # noqa: E402
 
 ENV_ID = "SinkFlex/Tau2Retail-v0"
 

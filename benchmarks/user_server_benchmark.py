@@ -1,7 +1,7 @@
 """How fast episodes run against an LLM user behind a real server: the env pool's parallel calls against one at a time.
 
-    python recipes/user_server_benchmark.py                          # transformers serve + SmolLM2, 8 episodes
-    python recipes/user_server_benchmark.py --api_base http://127.0.0.1:8000/v1 --model NAME   # a running server
+    python benchmarks/user_server_benchmark.py                          # transformers serve + SmolLM2, 8 episodes
+    python benchmarks/user_server_benchmark.py --api_base http://127.0.0.1:8000/v1 --model NAME   # a running server
 
 It starts `transformers serve` with the checkpoint (default: SmolLM2-135M-Instruct converted by
 `convert_smollm2.py`) on a free port, `--continuous-batching` unless told otherwise, and runs the same retail
@@ -19,6 +19,7 @@ import os
 import platform
 import socket
 import subprocess
+import sys
 import time
 import urllib.request
 from dataclasses import dataclass, field
@@ -28,7 +29,9 @@ from pathlib import Path
 os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-import recipe_utils as ru  # noqa: E402  (the recipes folder is on sys.path when a recipe runs)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))  # the recipes' shared code
+import convert_smollm2  # noqa: E402
+import recipe_utils as ru  # noqa: E402
 
 
 @dataclass
@@ -139,7 +142,7 @@ def main(argv: list[str] | None = None) -> dict:
     (a,) = HfArgumentParser(UserServerArguments).parse_args_into_dataclasses(argv)
     proc, api_base, model = None, a.api_base, a.model
     if api_base is None:
-        model = str(ru.resolve_model_path(a.model) if a.model else ru.default_smollm2_checkpoint())
+        model = str(ru.resolve_model_path(a.model) if a.model else convert_smollm2.default_checkpoint())
         proc, api_base = start_server(model, a.continuous_batching)
     if model is None:
         raise ru.RecipeError("--api_base needs --model, the name the server serves")

@@ -1,6 +1,6 @@
 """Does GRPO raise the real tau2 reward? Seeds x {GRPO, the same run with learning_rate 0}, evaluated before and after.
 
-    python recipes/learning_study.py --seeds 0 1 2 --jobs 2 --output_dir outputs/learning-study
+    python benchmarks/learning_study.py --seeds 0 1 2 --jobs 2 --output_dir outputs/learning-study
 
 Every run is the default main job (`grpo_retail.py --config configs/tiny_cpu.yaml`, warm start included) with one
 seed; the control is the same run with `learning_rate 0` (same rollouts, no weight change). The metric is the mean
@@ -11,7 +11,7 @@ final model ("after"), each evaluation with its own sampling seed. Held-out: pas
 each GRPO and control run. Runs and evaluations are separate processes (`--jobs` at a time, the cores split between
 them). Writes `study.json` and `study.png`.
 
-    python recipes/learning_study.py --config recipes/configs/synth_tiny_cpu.yaml --train_tasks 8 \
+    python benchmarks/learning_study.py --config recipes/configs/synth_tiny_cpu.yaml --train_tasks 8 \
         --heldout_splits synth-test test --heldout_tasks 40 --model_name_or_path outputs/sft-synth
 """
 
@@ -30,14 +30,15 @@ from pathlib import Path
 
 os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))  # the recipes' shared code
 import recipe_utils as ru  # noqa: E402
 
-HERE = Path(__file__).parent
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
 
 @dataclass
 class StudyArguments:
-    config: str = field(default=str(HERE / "configs" / "tiny_cpu.yaml"), metadata={"help": "GRPO config to study."})
+    config: str = field(default=str(RECIPES / "configs" / "tiny_cpu.yaml"), metadata={"help": "GRPO config to study."})
     model_name_or_path: str | None = field(default=None, metadata={"help": "Start checkpoint; default: warm start."})
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2], metadata={"help": "One GRPO + one control per seed."})
     max_steps: int | None = field(default=None, metadata={"help": "GRPO steps per run (default: the config's)."})
@@ -73,7 +74,7 @@ def eval_command(study: StudyArguments, cfg, model: str, out: Path, seed: int, t
     script, args = cfg
     selection = ["--task_ids", *tasks] if tasks else ["--split", split, "--num_tasks", str(study.heldout_tasks),
                                                       "--task_seed", str(script.task_seed)]
-    return [sys.executable, str(HERE / "eval_retail.py"), "--model_name_or_path", model, "--domain", script.domain,
+    return [sys.executable, str(RECIPES / "eval_retail.py"), "--model_name_or_path", model, "--domain", script.domain,
             *selection, "--num_trials", str(trials), "--env_id", args.env_id, "--env_kwargs", json.dumps(args.env_kwargs),
             "--max_turns", str(args.max_turns), "--max_new_tokens_per_turn", str(args.max_new_tokens_per_turn),
             "--max_episode_tokens", str(args.max_episode_tokens), "--temperature", "1.0", "--seed", str(seed),
@@ -86,7 +87,7 @@ def train_command(study: StudyArguments, model: str, out: Path, seed: int, lr: f
     import grpo_retail
 
     _, args, _ = grpo_retail.parse_args(["--config", study.config, "--output_dir", str(out)])
-    cmd = [sys.executable, str(HERE / "grpo_retail.py"), "--config", study.config, "--model_name_or_path", model,
+    cmd = [sys.executable, str(RECIPES / "grpo_retail.py"), "--config", study.config, "--model_name_or_path", model,
            "--seed", str(seed), "--output_dir", str(out), "--overwrite_output_dir", "true", "--eval_strategy", "no",
            "--eval_on_start", "false", "--save_strategy", "steps", "--save_steps", str(args.num_iterations),
            "--save_total_limit", "1", "--disable_tqdm", "true"]

@@ -1,6 +1,6 @@
 """Attention-kernel speed: sink_flex with sinks, sink_flex without, and PyTorch's SDPA (no sinks), same shapes.
 
-    python recipes/attention_speed.py --lengths 1024 2048 4096 8192 --heads 8 --kv-heads 2 --head-dim 32
+    python benchmarks/attention_speed.py --lengths 1024 2048 4096 8192 --heads 8 --kv-heads 2 --head-dim 32
 
 One forward + backward of the attention function alone (q/k/v require grad, the loss is sum(out^2)) per point, best
 of `--repeats`, fp32. SDPA has no sink term, so its time is the floor a sink kernel is measured against: the table's

@@ -17,9 +17,9 @@ with TRL's padded update, with packed rows of whole episodes (``share_prefixes``
 rows (a group's prompt computed once); ``step_s`` is the trainer's ``time/update_s`` (wall), ``cpu_s`` the step's CPU time (less
 disturbed by other jobs on a shared machine), the peak covers the whole step.
 
-    python recipes/memory_benchmark.py --backends eager sink_flex --lengths 1024 2048 4096 8192
-    python recipes/memory_benchmark.py --device cuda --presets gpt-oss-20b-4l --backends eager flex_attention sink_flex
-    python recipes/memory_benchmark.py --mode grpo --backends sink_flex --episodes 8192x2 1024x2+8192x2
+    python benchmarks/memory_benchmark.py --backends eager sink_flex --lengths 1024 2048 4096 8192
+    python benchmarks/memory_benchmark.py --device cuda --presets gpt-oss-20b-4l --backends eager flex_attention sink_flex
+    python benchmarks/memory_benchmark.py --mode grpo --backends sink_flex --episodes 8192x2 1024x2+8192x2
 
 Presets are config factories in ``PRESETS``; add one to benchmark another shape.
 """
@@ -524,7 +524,7 @@ def main(argv: list[str] | None = None) -> list[Point]:
     parser.add_argument("--packing", nargs="+", default=list(PACKINGS), help=f"grpo: any of {PACKINGS}")
     parser.add_argument("--beta", type=float, default=0.0, help="grpo: KL coefficient (> 0: reference model pass)")
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per point")
-    parser.add_argument("--numerics", action="store_true", help="also run recipes/bench_numerics.py at --lengths")
+    parser.add_argument("--numerics", action="store_true", help="also run benchmarks/bench_numerics.py at --lengths")
     parser.add_argument("--out", type=Path, default=Path("outputs/memory_benchmark"))
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)

@@ -1,22 +1,18 @@
-"""The ``sink_flex`` attention backend for transformers: exact learned attention sinks without S x S memory.
+"""The ``sink_flex`` dispatcher: transformers' attention function and mask function, and the sink rescale.
 
-Registered on import as ``attn_implementation="sink_flex"`` (attention function and mask function). Semantics are
-eager attention with a zero-value sink logit ``s_h`` per head: ``O = sigmoid(lse - s_h) * O_std`` with ``lse`` the
-fp32 log-sum-exp of the visible scores, mask = causal AND (sliding window OR key < p) AND padding (p is
-``config.visible_prefix_length``, 0 for models without it). Models without sinks (``s_aux=None``) get plain attention.
-When the mask is plain causal over each row's contiguous real tokens (training and prefill without a sliding window
-shorter than the row) and the kernel choice is ``auto``, PyTorch's fused SDPA runs (:func:`_sdpa_causal`: the kernel
-the ``sdpa`` backend runs, memory linear in S): for models without sinks on any device, and with sinks on CPU in fp32
-(its flash kernel's lse gives the sink rescale, :class:`_FlashSinksCPU`).
+Semantics are eager attention with a zero-value sink logit ``s_h`` per head: ``O = sigmoid(lse - s_h) * O_std`` with
+``lse`` the fp32 log-sum-exp of the visible scores, mask = causal AND (sliding window OR key < p) AND padding (p is
+``config.visible_prefix_length`` on sliding layers, 0 for models without it). Models without sinks (``s_aux=None``)
+get plain attention. The dispatcher picks one kernel per call (:func:`select_kernel`):
 
-Kernels (see :func:`_select_kernel`): ``flex`` = compiled FlexAttention (:mod:`.flex_cuda`: one compiled region
-with dynamic lengths, the mask as data, cached block tables, the sink as an extra key so the output is rounded
-once; never run uncompiled on CUDA), the default on CUDA; ``blockwise`` = exact row-block / key-chunk attention in plain PyTorch with a
-recomputing backward (:mod:`.blockwise`), the default on CPU and the decode path (few queries, no grad) everywhere.
+* plain causal over each row's contiguous real tokens (training and prefill without a window shorter than the row),
+  kernel choice ``auto``: PyTorch's fused SDPA (:mod:`.sdpa`), for models without sinks on any device, and with
+  sinks on CPU in fp32 (its flash kernel's lse gives the sink rescale);
+* ``flex``: compiled FlexAttention (:mod:`.flex_cuda`), the default on CUDA; never run uncompiled there;
+* ``blockwise``: exact row-block / key-chunk attention in plain PyTorch (:mod:`.blockwise`), the default on CPU and
+  the decode path (few queries, no grad) everywhere; also what a dense 4D tensor mask runs on.
+
 Override with the env var ``SINK_FLEX_KERNEL=flex|blockwise|auto`` (wins) or a config attribute ``sink_flex_kernel``.
-Before flex, q/k/v are cast to one dtype (:func:`common_dtype`). A dense 4D tensor mask is accepted and runs on the
-blockwise kernel without block skipping; a BlockMask's tables and mask_mod go to flex (or its block structure drives
-the blockwise kernel).
 
 Left out (each raises): attention dropout, bidirectional attention, logit softcapping and position biases; mask
 overlays that unmask keys outside causal AND (window OR prefix) are not supported (see :mod:`.masks`).
@@ -33,7 +29,11 @@ from transformers.masking_utils import bidirectional_mask_function, causal_mask_
 
 from . import flex_cuda
 from .blockwise import blockwise_attention
-from .masks import SinkFlexMask, offset_mask, real_spans, recognize_mask_function
+from .masks import SinkFlexMask, is_standard_mask_function, offset_mask, real_spans, visible_prefix_length
+from .sdpa import fused_sinks_supported, sdpa_causal
+
+__all__ = ["KERNELS", "KERNEL_ENV", "common_dtype", "compiles_flex", "select_kernel", "sink_flex_attention_forward", "sink_flex_mask", "sink_rescale",
+           "to_mask"]
 
 KERNEL_ENV = "SINK_FLEX_KERNEL"
 KERNELS = ("auto", "flex", "blockwise")
@@ -62,7 +62,7 @@ def common_dtype(query, key, value) -> torch.dtype:
     return torch.promote_types(torch.promote_types(query.dtype, key.dtype), value.dtype)
 
 
-def _compile_flex(device: torch.device) -> bool:
+def compiles_flex(device: torch.device) -> bool:
     """Compiled FlexAttention is the CUDA kernel; on CPU flex runs uncompiled (a no_grad check of the same code)."""
     return device.type == "cuda"
 
@@ -76,7 +76,7 @@ def _flex(query, key, value, mask, scale, sinks):
         inputs = flex_cuda.inputs_from_block_mask(mask, query.shape[0], with_sink)
     else:
         inputs = flex_cuda.flex_inputs(mask, query.device, with_sink)
-    if _compile_flex(query.device):
+    if compiles_flex(query.device):
         with torch.autocast(query.device.type, enabled=False):  # q/k/v already share a dtype; the kernel is fp32
             return flex_cuda.run_compiled(query, key, value, inputs, scale, sinks)
     # uncompiled CPU flex, only without grad: PyTorch refuses inputs that require grad there
@@ -88,7 +88,7 @@ def _kernel_choice(module: torch.nn.Module) -> str:
     return os.environ.get(KERNEL_ENV) or getattr(getattr(module, "config", None), "sink_flex_kernel", None) or "auto"
 
 
-def _select_kernel(choice: str, query: torch.Tensor, needs_grad: bool) -> str:
+def select_kernel(choice: str, query: torch.Tensor, needs_grad: bool) -> str:
     device = query.device.type
     if device not in SUPPORTED_DEVICES:
         raise ValueError(f"sink_flex: unsupported device {query.device} (supported: {', '.join(SUPPORTED_DEVICES)})")
@@ -99,7 +99,7 @@ def _select_kernel(choice: str, query: torch.Tensor, needs_grad: bool) -> str:
     if choice == "auto":
         decoding = query.shape[2] <= DECODE_MAX_QUERIES and not needs_grad
         return "flex" if device == "cuda" and not decoding else "blockwise"
-    if choice == "flex" and not _compile_flex(query.device) and needs_grad:
+    if choice == "flex" and not compiles_flex(query.device) and needs_grad:
         raise ValueError(
             "sink_flex: the flex kernel has no backward on CPU (PyTorch refuses it); "
             f"use {KERNEL_ENV}=blockwise (the CPU default) or run under torch.no_grad()"
@@ -107,14 +107,16 @@ def _select_kernel(choice: str, query: torch.Tensor, needs_grad: bool) -> str:
     return choice
 
 
-def _as_mask(attention_mask, module, query, key, sliding_window) -> SinkFlexMask | BlockMask | torch.Tensor:
+def to_mask(attention_mask, module, query, key, sliding_window=None) -> SinkFlexMask | BlockMask | torch.Tensor:
+    """What the kernels take for an attention function's ``attention_mask``: a SinkFlexMask or BlockMask as given,
+    a dense tensor cut to the keys, and for None causal attention with the queries aligned to the end of the keys."""
     if isinstance(attention_mask, (SinkFlexMask, BlockMask)):
         return attention_mask
     if isinstance(attention_mask, torch.Tensor):
         return attention_mask[:, :, :, : key.shape[-2]]
     if attention_mask is None:  # called without a mask: causal, queries aligned to the end of the keys
         q_len, kv_len = query.shape[2], key.shape[2]
-        prefix = int(getattr(getattr(module, "config", None), "visible_prefix_length", 0) or 0)
+        prefix = visible_prefix_length(getattr(module, "config", None)) if sliding_window is not None else 0
         return SinkFlexMask(query.shape[0], q_len, kv_len, kv_len - q_len, 0, sliding_window, prefix, None, None)
     raise TypeError(
         "sink_flex: attention_mask must be a SinkFlexMask (built by the registered mask function), a BlockMask, "
@@ -142,65 +144,6 @@ def _plain_causal_rows(mask, query, key) -> list[tuple[int, int]] | None:
         spans = real_spans(mask.padding)
         mask.cache["causal_rows"] = None if spans is None else [(s, s + n) for s, n in zip(*spans, strict=True)]
     return mask.cache["causal_rows"]
-
-
-class _FlashSinksCPU(torch.autograd.Function):
-    """Causal attention with a zero-value sink on PyTorch's CPU flash kernel: ``O = sigmoid(lse - s) * O_flash``.
-
-    The kernel returns the log-sum-exp it computed, so the sink costs one elementwise rescale. Backward: with
-    ``w = sigmoid(lse - s)`` and ``F = w * O``, the flash backward run on ``grad_out = w * g`` and ``out = F`` gives the
-    exact dq/dk/dv (its ``rowsum(grad_out * out)`` term then carries the sink's share of d lse as well), and
-    ``ds = -sum(rowsum(g * F) * (1 - w))``. A private ATen op (PyTorch keeps it for its own SDPA dispatch): SDPA's
-    public function returns no lse, and without it the sink would need a second pass over the keys.
-    """
-
-    @staticmethod
-    def forward(ctx, query, key, value, sinks, scale):
-        out, lse = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu(query, key, value, 0.0, True, scale=scale)
-        w = torch.sigmoid(lse - sinks[:, None])
-        final = out * w.unsqueeze(-1)
-        ctx.save_for_backward(query, key, value, final, lse, w)
-        ctx.scale = scale
-        return final
-
-    @staticmethod
-    def backward(ctx, grad):
-        query, key, value, final, lse, w = ctx.saved_tensors
-        dq, dk, dv = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward(
-            grad * w.unsqueeze(-1), query, key, value, final, lse, 0.0, True, scale=ctx.scale)
-        dsinks = -((grad * final).sum(-1) * (1 - w)).sum((0, 2))
-        return dq, dk, dv, dsinks, None
-
-
-def _fused_sinks(query, key, value, sinks) -> bool:
-    """Sinks run on the CPU flash kernel in fp32 outside autocast (bf16 would round the output twice: once in the
-    kernel, once after the rescale); elsewhere they take the blockwise or flex kernel."""
-    return (query.device.type == "cpu" and not torch.is_autocast_enabled("cpu")
-            and all(t.dtype == torch.float32 for t in (query, key, value, sinks)))
-
-
-def _sdpa_causal(query, key, value, rows, scale, sinks=None) -> torch.Tensor:
-    """Plain causal: PyTorch's fused SDPA (flash on CPU and CUDA; memory linear in S), per row's real span; with
-    sinks, the CPU flash kernel and its lse (:class:`_FlashSinksCPU`).
-
-    Exact, and the same kernel transformers' ``sdpa`` backend runs for unpadded batches; padded batches run one
-    call per row over its real tokens instead of materializing a [B, 1, S, S] mask.
-    """
-    gqa = query.shape[1] != key.shape[1]
-
-    def attend(q, k, v):
-        if sinks is not None:
-            return _FlashSinksCPU.apply(q, k, v, sinks, scale)
-        return torch.nn.functional.scaled_dot_product_attention(q, k, v, is_causal=True, scale=scale, enable_gqa=gqa)
-
-    if all(r == (0, key.shape[2]) for r in rows):
-        return attend(query, key, value)
-    out = query.new_zeros(*query.shape[:3], value.shape[-1])
-    for b, (start, end) in enumerate(rows):
-        if end > start:
-            span = slice(start, end)
-            out[b, :, span] = attend(query[b : b + 1, :, span], key[b : b + 1, :, span], value[b : b + 1, :, span])[0]
-    return out
 
 
 def sink_flex_attention_forward(
@@ -231,15 +174,15 @@ def sink_flex_attention_forward(
     if s_aux is not None and s_aux.shape != (query.shape[1],):
         raise ValueError(f"sink_flex: s_aux must have one sink logit per query head, got shape {tuple(s_aux.shape)}")
     scale = query.shape[-1] ** -0.5 if scaling is None else scaling
-    mask = _as_mask(attention_mask, module, query, key, sliding_window)
+    mask = to_mask(attention_mask, module, query, key, sliding_window)
     needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (query, key, value, s_aux))
     choice = _kernel_choice(module)
-    kernel = _select_kernel(choice, query, needs_grad)
+    kernel = select_kernel(choice, query, needs_grad)
 
     # a forced kernel runs as forced
-    fused = choice == "auto" and (s_aux is None or _fused_sinks(query, key, value, s_aux))
+    fused = choice == "auto" and (s_aux is None or fused_sinks_supported(query, key, value, s_aux))
     if fused and (rows := _plain_causal_rows(mask, query, key)) is not None:
-        return _sdpa_causal(query, key, value, rows, scale, s_aux).transpose(1, 2).contiguous(), None
+        return sdpa_causal(query, key, value, rows, scale, s_aux).transpose(1, 2).contiguous(), None
     if kernel == "flex" and not isinstance(mask, torch.Tensor):
         out = _flex(query, key, value, mask, scale, s_aux)
     else:
@@ -262,19 +205,20 @@ def sink_flex_mask(
 ) -> SinkFlexMask:
     """transformers mask function: a :class:`SinkFlexMask` instead of a [B, 1, q, kv] tensor.
 
-    ``local_size`` is set by transformers on sliding layers. When ``mask_function`` is a pattern we recognize the mask
-    is analytic; otherwise it is kept (with offsets) and evaluated exactly on every visited tile.
+    The window (``local_size``, set by transformers on sliding layers) and the visible prefix (:func:`.masks.
+    visible_prefix_length` of ``config``) arrive as data. When ``mask_function`` is exactly the standard one for them
+    (:func:`.masks.is_standard_mask_function`) the mask is analytic; otherwise it is kept (with offsets) and
+    evaluated exactly on every visited tile.
     """
     if not getattr(config, "is_causal", True) or mask_function is bidirectional_mask_function:
         raise ValueError("sink_flex: only causal attention is supported (got a bidirectional mask request)")
     q_offset, kv_offset = int(q_offset), int(kv_offset)
-    recognized = recognize_mask_function(mask_function)
-    if recognized is not None:
-        (window, prefix), extra = recognized, None
-    else:  # the exact function goes along; window/prefix only bound which tiles are visited
-        window = local_size
-        prefix = int(getattr(config, "visible_prefix_length", 0) or 0)
-        if prefix and window is not None:
+    window = local_size  # transformers passes the window of sliding layers
+    prefix = visible_prefix_length(config) if window is not None else 0
+    extra = None
+    if not is_standard_mask_function(mask_function, sliding=window is not None, prefix=prefix):
+        # the exact function goes along; window/prefix only bound which tiles are visited
+        if prefix:
             # an unrecognized overlay may place the prefix elsewhere (packed sequences restart positions per document,
             # so each document has its own prefix): only causality still bounds the tiles
             window, prefix = None, 0

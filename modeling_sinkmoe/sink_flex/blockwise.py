@@ -18,7 +18,10 @@ from __future__ import annotations
 import torch
 from torch.nn.attention.flex_attention import BlockMask
 
+from . import blocks
 from .masks import SinkFlexMask
+
+__all__ = ["KV_BLOCK", "KV_CHUNK", "Q_BLOCK", "blockwise_attention"]
 
 # Rows (queries) per block, kv positions per planning block, and the largest kv chunk one matmul sees.
 # 256 x 1024 fp32 tiles keep the working set a few MB per KV head group; larger chunks mean fewer Python steps.
@@ -27,16 +30,15 @@ KV_BLOCK = 128
 KV_CHUNK = 1024
 
 _FLOAT_MIN = torch.finfo(torch.float32).min
-Plan = list[tuple[int, int, list[tuple[int, int, bool]]]]  # (q0, q1, [(k0, k1, fully_visible), ...])
 
 
 class _Tiles:
-    """Which key chunks each query block visits, and the mask to apply on each tile."""
+    """Which key chunks each query block visits (:func:`.blocks.plan`), and the mask to apply on each tile."""
 
     def __init__(self, mask: SinkFlexMask | BlockMask | torch.Tensor, batch_size: int, q_len: int, kv_len: int, device):
         self.mask, self.device = mask, device
         if isinstance(mask, SinkFlexMask):
-            self.plan = _cached_plan(mask)
+            self.plan = blocks.plan_for(mask, Q_BLOCK, KV_BLOCK, KV_CHUNK)
             if "blockwise_mods" not in mask.cache:  # built once per mask, i.e. once per layer type and forward
                 batched = mask.padding is not None or mask.extra is not None
                 b = torch.arange(batch_size if batched else 1, device=device)[:, None, None]
@@ -46,17 +48,12 @@ class _Tiles:
         elif isinstance(mask, BlockMask):
             # its block structure (union over batch) picks the tiles; mask_mod masks the partial ones and, as in
             # flex, tiles that are full in every sequence skip it
-            blocks = mask.to_dense()
-            if blocks.shape[1] != 1:
+            any_vis, all_vis = blocks.block_mask_structure(mask)
+            if any_vis.shape[1] != 1:
                 raise ValueError("sink_flex: per-head BlockMasks are not supported by the blockwise kernel")
-            any_vis = blocks.any(0)[0].cpu()
-            all_vis = torch.zeros_like(any_vis)
-            if mask.full_kv_num_blocks is not None:
-                full = BlockMask.from_kv_blocks(mask.full_kv_num_blocks, mask.full_kv_indices,
-                                                BLOCK_SIZE=mask.BLOCK_SIZE, seq_lengths=mask.seq_lengths)
-                all_vis = full.to_dense().bool().all(0)[0].cpu()
             q_block, kv_block = mask.BLOCK_SIZE
-            self.plan = _plan(any_vis, all_vis, q_block, kv_block, q_len, kv_len, KV_CHUNK)
+            self.plan = blocks.plan(any_vis.any(0)[0].cpu(), all_vis.all(0)[0].cpu(), q_block, kv_block, q_len,
+                                    kv_len, KV_CHUNK)
             self.mods = {False: mask.mask_mod, True: None}
             # flex calls mask_mod with the real batch index even when the tables broadcast over the batch
             self.b = torch.arange(batch_size, device=device)[:, None, None]
@@ -87,72 +84,6 @@ class _Tiles:
         ki = torch.arange(k0, k1, device=self.device)[None, None, :]
         visible = torch.broadcast_to(mod(self.b, self.h, qi, ki), (-1, q1 - q0, k1 - k0))
         scores.unflatten(2, (q1 - q0, groups)).masked_fill_(~visible[:, None, :, None, :], float("-inf"))
-
-
-def _cached_plan(mask: SinkFlexMask) -> Plan:
-    key = ("blockwise_plan", Q_BLOCK, KV_BLOCK, KV_CHUNK)
-    if key not in mask.cache:
-        mask.cache[key] = make_plan(mask, *key[1:])
-    return mask.cache[key]
-
-
-def make_plan(mask: SinkFlexMask, q_block: int, kv_block: int, kv_chunk: int) -> Plan:
-    """Per query block, the runs of key blocks the structure allows, split where full/partial changes and at
-    ``kv_chunk`` keys; key blocks that are padding in every sequence are dropped.
-
-    Pure interval arithmetic per query block (same answer as :func:`~modeling_sinkmoe.masks.block_structure`, which
-    the tests check), so planning costs O(visited tiles) Python steps and a decode step plans in microseconds.
-    """
-    n_kv = -(-mask.kv_len // kv_block)
-    real = None
-    if mask.padding is not None:
-        pad = torch.nn.functional.pad(mask.padding, (0, n_kv * kv_block - mask.kv_len))
-        real = pad.view(pad.shape[0], n_kv, kv_block).any(-1).any(0).tolist()
-    # few queries (decode): same tile budget, so longer key chunks and fewer online-softmax steps
-    kv_chunk = max(kv_chunk, q_block * kv_chunk // min(q_block, mask.q_len) // kv_block * kv_block)
-    max_run = max(1, kv_chunk // kv_block)
-    w, p, off = mask.window, mask.prefix if mask.window is not None else 0, mask.kv_offset
-    plan: Plan = []
-    for q0 in range(0, mask.q_len, q_block):
-        q1 = min(q0 + q_block, mask.q_len)
-        qa0, qa1 = q0 + mask.q_offset, q1 - 1 + mask.q_offset  # first / last absolute query position
-        # visible keys (absolute): [lo, qa1] and the prefix [0, p); fully visible: [full_lo, qa0] and [0, p)
-        lo = -(1 << 62) if w is None else qa0 - w + 1
-        full_lo = -(1 << 62) if w is None else qa1 - w + 1
-        chunks: list[tuple[int, int, bool]] = []
-        start = start_full = None
-        for j in range(n_kv + 1):
-            if j < n_kv:
-                ka0, ka1 = j * kv_block + off, min((j + 1) * kv_block, mask.kv_len) - 1 + off
-                causal = ka0 <= qa1
-                vis = causal and (ka1 >= lo or ka0 < p) and (real is None or real[j])
-                full = vis and ka1 <= qa0 and (ka0 >= full_lo or ka1 < p)
-            else:
-                vis = full = False
-            if start is not None and (not vis or full != start_full or j - start == max_run):
-                chunks.append((start * kv_block, min(j * kv_block, mask.kv_len), start_full))
-                start = None
-            if vis and start is None:
-                start, start_full = j, full
-        plan.append((q0, q1, chunks))
-    return plan
-
-
-def _plan(any_vis, all_vis, q_block, kv_block, q_len, kv_len, kv_chunk) -> Plan:
-    max_run = max(1, kv_chunk // kv_block)
-    plan: Plan = []
-    for i, (row_any, row_all) in enumerate(zip(any_vis.tolist(), all_vis.tolist(), strict=True)):
-        chunks: list[tuple[int, int, bool]] = []
-        start = None
-        for j in range(len(row_any) + 1):
-            vis = j < len(row_any) and row_any[j]
-            if start is not None and (not vis or row_all[j] != row_all[start] or j - start == max_run):
-                chunks.append((start * kv_block, min(j * kv_block, kv_len), row_all[start]))
-                start = None
-            if vis and start is None:
-                start = j
-        plan.append((i * q_block, min((i + 1) * q_block, q_len), chunks))
-    return plan
 
 
 def _forward(q, k, v, tiles: _Tiles, groups: int):

@@ -25,7 +25,7 @@ input-dtype scores and its ``scale`` is the sum of its input-dtype probabilities
 of the kernel its forward selects and its ``scale`` is the fp32 factor it applies (never rounded); ``fp64_rounded``'s
 ``scale`` is rounded to the input dtype, hence larger than sink_flex's.
 
-    python recipes/bench_numerics.py --lengths 256 1024 --dtype bf16 --out outputs/numerics
+    python benchmarks/bench_numerics.py --lengths 256 1024 --dtype bf16 --out outputs/numerics
 
 Writes ``<out>/numerics.json`` and ``<out>/numerics.csv`` (one row per backend x case x quantity) and prints markdown
 tables.
@@ -150,11 +150,10 @@ def _sink_flex_lse(module, q, k, v, window, scale):
     """Diagnostic LSE for the lse/scale columns: the blockwise kernel's fp32 LSE on the same inputs. The blockwise
     kernel (the CPU default) uses exactly this LSE; the CUDA flex kernel folds the sink into its own softmax as an
     extra key and exposes no un-sinked LSE, so on CUDA these two columns describe the blockwise kernel."""
-    from modeling_sinkmoe.blockwise import blockwise_attention
-    from modeling_sinkmoe.sink_flex import _as_mask
+    from modeling_sinkmoe.sink_flex import blockwise_attention, to_mask
 
     with torch.no_grad():
-        out, lse = blockwise_attention(q, k, v, _as_mask(None, module, q, k, window), scale)
+        out, lse = blockwise_attention(q, k, v, to_mask(None, module, q, k, window), scale)
     return out, lse.float()
 
 
@@ -172,7 +171,7 @@ def _run_flex_attention(q, k, v, sinks, window, prefix, scale):
     from torch.nn.attention.flex_attention import create_block_mask
     from transformers.integrations.flex_attention import flex_attention_forward
 
-    from modeling_sinkmoe.masks import structure_mask
+    from modeling_sinkmoe.sink_flex.masks import structure_mask
 
     module = _StandIn(sinks, q.shape[1] // k.shape[1], prefix)
     if q.device.type == "cpu":  # fail exactly as transformers does, before building a mask
@@ -193,11 +192,10 @@ def _run_lse_rounded_to_bf16(q, k, v, sinks, window, prefix, scale):
     Only the rounding differs from sink_flex (renormalization in fp32, output cast to the input dtype), so the
     excess error over sink_flex is what transformers' ``lse.to(value.dtype)`` step alone costs.
     """
-    from modeling_sinkmoe.blockwise import blockwise_attention
-    from modeling_sinkmoe.sink_flex import _as_mask
+    from modeling_sinkmoe.sink_flex import blockwise_attention, to_mask
 
     module = _StandIn(sinks, q.shape[1] // k.shape[1], prefix)
-    out_std, lse = blockwise_attention(q, k, v, _as_mask(None, module, q, k, window), scale)
+    out_std, lse = blockwise_attention(q, k, v, to_mask(None, module, q, k, window), scale)
     # .to(bf16) has an identity gradient in autograd, so the gradients also see the rounded forward
     lse = lse.to(torch.bfloat16).float()
     factor = torch.sigmoid(lse - sinks.float()[None, :, None])

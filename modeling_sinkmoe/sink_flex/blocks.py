@@ -1,0 +1,193 @@
+"""Block arithmetic of ``sink_flex``: which (query block, key block) tiles a mask can see, computed once per mask
+and emitted in the forms the kernels read.
+
+A mask's *block structure* is a pair of ``[n_q, n_kv]`` bools: ``any`` (a superset of the tiles holding a visible
+pair) and ``all`` (a subset of the tiles where every pair is visible). It comes from per-block ranges of positions
+(causal / window / prefix arithmetic, or a prefix tree's index, position and reach), O((S/block)^2) booleans and
+never S x S. Three emitters turn it into what a kernel reads: :func:`plan` (the blockwise kernel's runs of key
+chunks per query block), :func:`flex_tables` (FlexAttention's kv- and q-major tables, via :func:`tile_kinds` with
+the sink's slot) and :func:`prefix_tree_block_mask` (a BlockMask for the packer's prefix-tree rows).
+
+Left out: per-head structure (every mask here broadcasts over heads).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch.nn.attention.flex_attention import BlockMask
+
+from .masks import SinkFlexMask, prefix_tree_mask
+
+__all__ = [
+    "Plan",
+    "block_mask_structure",
+    "block_structure",
+    "flex_tables",
+    "ordered",
+    "plan",
+    "plan_for",
+    "prefix_tree_block_mask",
+    "prefix_tree_structure",
+    "structure",
+    "tile_kinds",
+]
+
+Plan = list[tuple[int, int, list[tuple[int, int, bool]]]]  # (q0, q1, [(k0, k1, fully_visible), ...])
+_FAR = 1 << 40  # beyond any index or position
+
+
+def block_structure(
+    q_len: int,
+    kv_len: int,
+    q_offset: int,
+    kv_offset: int,
+    window: int | None,
+    prefix: int,
+    q_block: int,
+    kv_block: int,
+    device: torch.device | str = "cpu",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(any, all)`` of causal AND (window OR prefix), both ``[ceil(q_len/q_block), ceil(kv_len/kv_block)]``,
+    from the first/last absolute position of each block."""
+    qs = torch.arange(0, q_len, q_block, device=device)
+    ks = torch.arange(0, kv_len, kv_block, device=device)
+    q0 = (qs + q_offset)[:, None]
+    q1 = (torch.clamp(qs + q_block, max=q_len) - 1 + q_offset)[:, None]
+    k0 = (ks + kv_offset)[None, :]
+    k1 = (torch.clamp(ks + kv_block, max=kv_len) - 1 + kv_offset)[None, :]
+    causal_any = k0 <= q1
+    causal_all = k1 <= q0
+    if window is None:
+        return causal_any, causal_all
+    # some q in [q0, q1] sees some kv in [k0, k1] within the window  <=>  [q0, q1] meets [k0, k1 + window - 1]
+    window_any = causal_any & (q0 <= k1 + window - 1)
+    window_all = causal_all & (k0 > q1 - window)
+    prefix_any = causal_any & (k0 < prefix)
+    prefix_all = causal_all & (k1 < prefix)
+    return window_any | prefix_any, window_all | prefix_all
+
+
+def structure(mask: SinkFlexMask, q_block: int, kv_block: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`block_structure` of a :class:`SinkFlexMask`, cached on it (its layers share one computation)."""
+    key = ("structure", q_block, kv_block)
+    if key not in mask.cache:
+        mask.cache[key] = block_structure(mask.q_len, mask.kv_len, mask.q_offset, mask.kv_offset, mask.window,
+                                          mask.prefix, q_block, kv_block)
+    return mask.cache[key]
+
+
+def prefix_tree_structure(position: torch.Tensor, reach: torch.Tensor, window: int | None, prefix: int,
+                          block: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(any, all)`` of :func:`~.masks.prefix_tree_mask` over square blocks, from per-block ranges of index,
+    position and reach."""
+    pad = -position.shape[0] % block
+
+    def ranges(t: torch.Tensor, fill_lo: int, fill_hi: int) -> tuple[torch.Tensor, torch.Tensor]:
+        lo = torch.nn.functional.pad(t, (0, pad), value=fill_lo).view(-1, block).amin(1)
+        hi = torch.nn.functional.pad(t, (0, pad), value=fill_hi).view(-1, block).amax(1)
+        return lo, hi
+
+    index = torch.arange(position.shape[0], device=position.device)
+    i_lo, i_hi = ranges(index, _FAR, -1)  # padded tail: no index, so it never widens a range
+    p_lo, p_hi = ranges(position, _FAR, -_FAR)
+    r_lo, r_hi = ranges(reach, _FAR, -1)
+    q, k = (slice(None), None), (None, slice(None))
+    any_visible = (i_lo[k] <= i_hi[q]) & (i_lo[q] < r_hi[k])
+    all_visible = (i_hi[k] <= i_lo[q]) & (i_hi[q] < r_lo[k])
+    if window is not None:
+        any_visible &= (p_lo[q] - p_hi[k] < window) | (p_lo[k] < prefix)
+        all_visible &= (p_hi[q] - p_lo[k] < window) | (p_hi[k] < prefix)
+    return any_visible, all_visible
+
+
+def block_mask_structure(block_mask: BlockMask) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(any, all)`` ``[B, H, n_q, n_kv]`` of a user BlockMask: its visited tiles, and those it marks full."""
+    any_visible = block_mask.to_dense().bool()
+    if block_mask.full_kv_num_blocks is None:
+        return any_visible, torch.zeros_like(any_visible)
+    full = BlockMask.from_kv_blocks(block_mask.full_kv_num_blocks, block_mask.full_kv_indices,
+                                    BLOCK_SIZE=block_mask.BLOCK_SIZE, seq_lengths=block_mask.seq_lengths)
+    return any_visible, full.to_dense().bool()
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Emitters
+
+
+def ordered(dense: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Block-level ``[..., n, m]`` bool -> (``num_blocks [..., n]``, ``indices [..., n, m]``) int32, visible first:
+    FlexAttention's table format."""
+    num = dense.sum(-1, dtype=torch.int32)
+    idx = torch.argsort((~dense).to(torch.int8), dim=-1, stable=True).to(torch.int32)
+    return num, idx
+
+
+def flex_tables(partial: torch.Tensor, full: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The 8 BlockMask tables (kv-major for the forward, q-major for the backward) from ``[B, H, n_q, n_kv]``."""
+    return (*ordered(partial), *ordered(full), *ordered(partial.transpose(-1, -2)), *ordered(full.transpose(-1, -2)))
+
+
+def tile_kinds(mask: SinkFlexMask, sink: bool, demote: bool, block: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(partial, full)`` [n_q, n_kv] bool over the keys plus the sink slot: which tiles flex visits with the
+    mask_mod and which without it. ``demote`` (padding or an extra mask_mod) makes every visited tile partial."""
+    any_vis, all_vis = (t.clone() for t in structure(mask, block, block))
+    kv_total = mask.kv_len + int(sink)
+    if -(-kv_total // block) > any_vis.shape[1]:  # the sink slot opens a new key block
+        any_vis, all_vis = (torch.nn.functional.pad(t, (0, 1)) for t in (any_vis, all_vis))
+    if kv_total % block:  # ragged last key block: the kernel's bounds and the mask_mod handle it
+        all_vis[:, -1] = False
+    if sink:  # every query sees the sink; its block needs the mask_mod (it also holds padding slots or real keys)
+        any_vis[:, mask.kv_len // block] = True
+        all_vis[:, mask.kv_len // block] = False
+    if demote:
+        all_vis = torch.zeros_like(all_vis)
+    return any_vis & ~all_vis, all_vis
+
+
+def plan(any_vis: torch.Tensor, all_vis: torch.Tensor, q_block: int, kv_block: int, q_len: int, kv_len: int,
+         kv_chunk: int) -> Plan:
+    """Per query block, the runs of visible key blocks, split where full/partial changes and at ``kv_chunk`` keys
+    (the blockwise kernel's schedule)."""
+    max_run = max(1, kv_chunk // kv_block)
+    out: Plan = []
+    for i, (row_any, row_all) in enumerate(zip(any_vis.tolist(), all_vis.tolist(), strict=True)):
+        chunks: list[tuple[int, int, bool]] = []
+        start = None
+        for j in range(len(row_any) + 1):
+            vis = j < len(row_any) and row_any[j]
+            if start is not None and (not vis or row_all[j] != row_all[start] or j - start == max_run):
+                chunks.append((start * kv_block, min(j * kv_block, kv_len), row_all[start]))
+                start = None
+            if vis and start is None:
+                start = j
+        out.append((i * q_block, min((i + 1) * q_block, q_len), chunks))
+    return out
+
+
+def plan_for(mask: SinkFlexMask, q_block: int, kv_block: int, kv_chunk: int) -> Plan:
+    """:func:`plan` of a :class:`SinkFlexMask`, cached on it; key blocks that are padding in every row are dropped,
+    and with few queries (decode) the key chunks grow so that a tile holds as many scores as a full one."""
+    key = ("plan", q_block, kv_block, kv_chunk)
+    if key not in mask.cache:
+        any_vis, all_vis = structure(mask, q_block, kv_block)
+        if mask.padding is not None:
+            n_kv = any_vis.shape[1]
+            padded = torch.nn.functional.pad(mask.padding, (0, n_kv * kv_block - mask.kv_len))
+            any_vis = any_vis & padded.view(padded.shape[0], n_kv, kv_block).any(-1).any(0).cpu()
+        chunk = max(kv_chunk, q_block * kv_chunk // min(q_block, mask.q_len) // kv_block * kv_block)
+        mask.cache[key] = plan(any_vis, all_vis, q_block, kv_block, mask.q_len, mask.kv_len, chunk)
+    return mask.cache[key]
+
+
+def prefix_tree_block_mask(position: torch.Tensor, reach: torch.Tensor, window: int | None, prefix: int,
+                           block: int = 128) -> BlockMask:
+    """:func:`~.masks.prefix_tree_mask` as a ``[1, 1, L, L]`` BlockMask: a tile is visited when some pair in it may
+    be visible, and marked full only when every pair is."""
+    length = position.shape[0]
+    any_vis, all_vis = prefix_tree_structure(position, reach, window, prefix, block)
+    tables = (t[None, None] for t in (*ordered(any_vis & ~all_vis), *ordered(all_vis)))
+    # kernels may evaluate the mask on the ragged tail of the last key block (and flex on the sink's slot after it)
+    tail = -length % block + block
+    mask_mod = prefix_tree_mask(torch.nn.functional.pad(position, (0, tail), value=_FAR),
+                                torch.nn.functional.pad(reach, (0, tail), value=0), window, prefix)
+    return BlockMask.from_kv_blocks(*tables, BLOCK_SIZE=block, mask_mod=mask_mod, seq_lengths=(length, length))
