@@ -23,7 +23,7 @@ import platform
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 
@@ -88,13 +88,14 @@ def record_scripts(task_ids: list[str], tokenizer, eos_ids: list[int], max_turns
 
     import envs
     from envs.tasks import get_task
-    from trainer.expert import ExpertBudgets, record_expert_episodes
+    from trainer.budget import EXPERT_BUDGET
+    from trainer.expert import record_expert_episodes
     from trainer.rendering import ChatRenderer
 
     solved, unsolved = record_expert_episodes(
         partial(gymnasium.make, ENV_ID, user="scripted"), ChatRenderer(tokenizer, eos_ids),
         [{"task_id": t} for t in task_ids], lambda row: envs.OracleAgent(get_task("retail", row["task_id"]), "retail"),
-        ExpertBudgets(max_turns=40, max_new_tokens_per_turn=32767, max_episode_tokens=32768))
+        replace(EXPERT_BUDGET, max_turns=40, max_new_tokens_per_turn=32767, max_episode_tokens=32768))
     if unsolved:
         raise ru.RecipeError(f"the expert did not solve tasks {[e.row['task_id'] for e in unsolved]}: pick others")
     return scripts_from_expert(solved, max_turns)

@@ -22,7 +22,7 @@ import subprocess
 import sys
 import time
 import urllib.request
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 
@@ -95,7 +95,8 @@ def run_episodes(a: UserServerArguments, api_base: str, model: str, workers: int
 
     import envs
     from envs.tasks import get_task
-    from trainer.expert import ExpertBudgets, record_expert_episodes
+    from trainer.budget import EXPERT_BUDGET
+    from trainer.expert import record_expert_episodes
     from trainer.metrics import user_usage
     from trainer.rendering import ChatRenderer
 
@@ -106,7 +107,7 @@ def run_episodes(a: UserServerArguments, api_base: str, model: str, workers: int
     solved, unsolved = record_expert_episodes(
         partial(gymnasium.make, "SinkFlex/Tau2Retail-v0", **user), ChatRenderer(tokenizer, [tokenizer.eos_token_id]),
         rows, lambda row: envs.OracleAgent(get_task("retail", row["task_id"])),
-        ExpertBudgets(max_turns=20, env_timeout_s=60, env_workers=workers))
+        replace(EXPERT_BUDGET, max_turns=20, env_timeout_s=60, env_workers=workers))
     seconds = time.perf_counter() - start
     episodes = solved + unsolved
     usage = [user_usage(e) for e in episodes]

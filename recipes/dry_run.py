@@ -205,17 +205,16 @@ def user(plan: Plan, domain: str, args) -> None:
         return
     plan.add(f"  env: {env_id}" + (" (not built: its hf user would load weights)" if kind == "hf" else " (builds)"))
     if kind != "hf":
-        build_env(plan, env_id, kwargs)
+        build_env(plan, env_id, kwargs, args.rollout_budget)
 
 
-def build_env(plan: Plan, env_id: str, kwargs: dict) -> None:
+def build_env(plan: Plan, env_id: str, kwargs: dict, budget) -> None:
     """`gymnasium.make` as the run does it (no reset: no user call is made), so bad env/user settings show here."""
-    import gymnasium
 
     import envs  # noqa: F401  (registers the Gymnasium ids)
 
     try:
-        gymnasium.make(env_id, **ru.resolve_env_kwargs(kwargs)).close()
+        budget.env_factory(env_id, ru.resolve_env_kwargs(kwargs))().close()
     except Exception as e:  # any failure to build is a setup problem
         plan.lines[-1] = plan.lines[-1].replace(" (builds)", " (does not build)")
         plan.problems.append(f"env {env_id} does not build with env_kwargs {kwargs}: {type(e).__name__}: {e}")

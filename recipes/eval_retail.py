@@ -17,7 +17,6 @@ import os
 import tempfile
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
-from functools import partial
 from pathlib import Path
 
 os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
@@ -68,7 +67,6 @@ def trainer_config(a: EvalArguments, workdir: str):
 
 
 def evaluate(a: EvalArguments) -> dict:
-    import gymnasium
 
     from trainer import MultiTurnGRPOTrainer
 
@@ -83,7 +81,7 @@ def evaluate(a: EvalArguments) -> dict:
         except ValueError as e:
             raise ru.RecipeError(str(e)) from e
         args.env_id = ru.env_id_for(a.domain, args.env_id)
-        env_factory = partial(gymnasium.make, args.env_id, **ru.resolve_env_kwargs(args.env_kwargs))
+        env_factory = args.rollout_budget.env_factory(args.env_id, ru.resolve_env_kwargs(args.env_kwargs))
         ru.probe_environment(env_factory, tasks[0])
         model, tokenizer, path = ru.load_model(a.model_name_or_path, attn, dtype, a.action_format)
         trainer = MultiTurnGRPOTrainer(model, args=args, env_factory=env_factory, train_dataset=tasks,

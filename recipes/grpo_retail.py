@@ -23,7 +23,6 @@ import signal
 import sys
 import time
 from dataclasses import dataclass, field
-from functools import partial
 from pathlib import Path
 
 os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
@@ -145,7 +144,6 @@ def handle_ctrl_c(callback):
 
 
 def main(argv: list[str] | None = None, callbacks: tuple = ()) -> dict:
-    import gymnasium
     from trl import get_peft_config
 
     import envs  # noqa: F401  (registers the Gymnasium ids)
@@ -159,7 +157,7 @@ def main(argv: list[str] | None = None, callbacks: tuple = ()) -> dict:
     resume = resume_point(args)
     train, evaluation = task_datasets(script)
     args.env_id = ru.env_id_for(script.domain, args.env_id)
-    env_factory = partial(gymnasium.make, args.env_id, **ru.resolve_env_kwargs(args.env_kwargs))
+    env_factory = args.rollout_budget.env_factory(args.env_id, ru.resolve_env_kwargs(args.env_kwargs))
     ru.probe_environment(env_factory, train[0])
     model_path = model_args.model_name_or_path or warm_start(script)
     model, tokenizer, model_path = ru.load_model(model_path, attn, model_args.dtype, args.action_format)

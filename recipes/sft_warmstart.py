@@ -17,8 +17,7 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import dataclass, field
-from functools import partial
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
@@ -63,26 +62,29 @@ def parse_args(argv: list[str] | None = None):
 
 def expert_dataset(script: WarmStartArguments, tasks, tokenizer, eos_ids: list[int]):
     """`(datasets.Dataset of input_ids/assistant_masks, per-task summary)`; RecipeError when nothing is usable."""
-    import gymnasium
     from datasets import Dataset
 
     import envs
     from envs.catalog import row_task
-    from trainer.expert import ExpertBudgets, ExpertError, record_expert_episodes, sft_row
+    from trainer.budget import EXPERT_BUDGET
+    from trainer.expert import ExpertError, record_expert_episodes, sft_row
     from trainer.rendering import ChatRenderer
 
     rows = [dict(row) for row in tasks for _ in range(script.episodes_per_task)]
-    env_factory = partial(gymnasium.make, script.env_id, **ru.resolve_env_kwargs(script.env_kwargs))
+    budget = replace(EXPERT_BUDGET, max_turns=script.max_turns, max_episode_tokens=script.max_episode_tokens,
+                     max_new_tokens_per_turn=script.max_episode_tokens - 1)
+    try:
+        env_factory = budget.env_factory(script.env_id, ru.resolve_env_kwargs(script.env_kwargs))
+    except ValueError as e:
+        raise ru.RecipeError(str(e)) from e
     try:
         renderer = ChatRenderer(tokenizer, eos_ids)
     except ValueError as e:  # e.g. a template that is not prefix-preserving and has no training variant in TRL
         raise ru.RecipeError(f"cannot render episodes with this chat template: {e}") from e
-    budgets = ExpertBudgets(max_turns=script.max_turns, max_episode_tokens=script.max_episode_tokens,
-                            max_new_tokens_per_turn=script.max_episode_tokens - 1)
     try:
         solved, unsolved = record_expert_episodes(
             env_factory, renderer, rows, lambda row: envs.OracleAgent(row_task(script.domain, row), script.domain),
-            budgets)
+            budget)
     except ExpertError as e:
         raise ru.RecipeError(f"cannot build the SFT dataset: {e}") from e
     for e in unsolved:

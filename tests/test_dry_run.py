@@ -113,8 +113,11 @@ def test_user_model_litellm_cannot_route_and_a_bad_env_are_problems(tmp_path, ca
     code, out, err = dry(capsys, ["--env_kwargs", user_kwargs(model="Qwen/Qwen3-32B", provider=None),
                                   "--output_dir", str(tmp_path)])
     assert code == 2 and "litellm cannot route user model 'Qwen/Qwen3-32B'" in err
-    code, out, err = dry(capsys, ["--env_kwargs", user_kwargs(max_turns=0), "--output_dir", str(tmp_path)])
-    assert code == 2 and "env SinkFlex/Tau2Retail-v0 does not build" in err and "max_turns must be >= 1" in err
+    code, out, err = dry(capsys, ["--env_kwargs", user_kwargs(max_user_tool_calls=-1), "--output_dir", str(tmp_path)])
+    assert code == 2 and "env SinkFlex/Tau2Retail-v0 does not build" in err and "max_user_tool_calls must be >= 0" in err
+    # the turn limit is the budget's, set once
+    code, out, err = dry(capsys, ["--env_kwargs", user_kwargs(max_turns=3), "--output_dir", str(tmp_path)])
+    assert code == 2 and "set it once, as the rollout budget's max_turns" in err
 
 
 def test_policy_model_is_described_without_a_download(tmp_path, capsys, tiny_checkpoint):

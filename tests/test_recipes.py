@@ -223,7 +223,6 @@ def test_swapped_checkpoint_with_lora_trains(arch, tiny_checkpoint, tmp_path):
 def test_default_config_budgets_fit_the_expert_episodes_of_its_tasks(config, tiny_checkpoint):
     """The default job's (and its confirmation's) turn and token budgets leave room for a perfect agent on every
     task it trains on."""
-    from functools import partial
 
     from envs import OracleAgent
     from envs.tasks import get_task, split_ids
@@ -236,8 +235,9 @@ def test_default_config_budgets_fit_the_expert_episodes_of_its_tasks(config, tin
     assert set(script.task_ids) <= set(split_ids("retail", "train"))  # never trains on held-out tasks
     tokenizer, eos = ru.load_tokenizer(str(tiny_checkpoint()))
     solved, unsolved = record_expert_episodes(
-        partial(gymnasium.make, args.env_id, **args.env_kwargs), ChatRenderer(tokenizer, eos),
-        [{"task_id": t} for t in script.task_ids], lambda row: OracleAgent(get_task("retail", row["task_id"])), args)
+        args.rollout_budget.env_factory(args.env_id, args.env_kwargs), ChatRenderer(tokenizer, eos),
+        [{"task_id": t} for t in script.task_ids], lambda row: OracleAgent(get_task("retail", row["task_id"])),
+        args.rollout_budget)
     assert not unsolved and len(solved) == len(script.task_ids)
     assert max(len(e) for e in solved) < args.max_episode_tokens
     # At least half the tasks need two or more tool calls including a write (tool use, not talk alone).
@@ -331,7 +331,6 @@ def test_telecom_trains_and_evaluates_with_domain_alone(tiny_checkpoint, tmp_pat
 
 
 def test_telecom_config_budgets_fit_its_expert_episodes(tiny_checkpoint, tmp_path):
-    from functools import partial
 
     from envs import OracleAgent
     from envs.tasks import get_task, split_ids
@@ -343,9 +342,9 @@ def test_telecom_config_budgets_fit_its_expert_episodes(tiny_checkpoint, tmp_pat
     assert model_args.model_name_or_path == ru.TINY and set(script.task_ids) <= set(split_ids("telecom", "train"))
     tokenizer, eos = ru.load_tokenizer(str(tiny_checkpoint()))
     solved, unsolved = record_expert_episodes(
-        partial(gymnasium.make, args.env_id, **args.env_kwargs), ChatRenderer(tokenizer, eos),
+        args.rollout_budget.env_factory(args.env_id, args.env_kwargs), ChatRenderer(tokenizer, eos),
         [{"task_id": t, "domain": "telecom"} for t in script.task_ids],
-        lambda row: OracleAgent(get_task("telecom", row["task_id"]), "telecom"), args)
+        lambda row: OracleAgent(get_task("telecom", row["task_id"]), "telecom"), args.rollout_budget)
     assert not unsolved and max(len(e) for e in solved) < args.max_episode_tokens
     # Every task needs the user to act on its phone (a gold user action), not the agent alone.
     assert all(any(a.requestor == "user" for a in get_task("telecom", t).evaluation_criteria.actions)
@@ -354,7 +353,6 @@ def test_telecom_config_budgets_fit_its_expert_episodes(tiny_checkpoint, tmp_pat
 
 def test_synth_config_budgets_fit_the_expert_episodes_of_its_short_tasks(tiny_checkpoint):
     """The synthesized config's budgets leave room for a perfect agent on its training tasks with up to two writes."""
-    from functools import partial
 
     from envs import OracleAgent, synth
     from envs.catalog import row_task
@@ -368,8 +366,8 @@ def test_synth_config_budgets_fit_the_expert_episodes_of_its_short_tasks(tiny_ch
     short = [r for r in rows if len(synth.gold_writes(row_task("retail", r))) <= 2]
     tokenizer, eos = ru.load_tokenizer(str(tiny_checkpoint()))
     solved, unsolved = record_expert_episodes(
-        partial(gymnasium.make, args.env_id, **args.env_kwargs), ChatRenderer(tokenizer, eos), short,
-        lambda row: OracleAgent(row_task("retail", row)), args)
+        args.rollout_budget.env_factory(args.env_id, args.env_kwargs), ChatRenderer(tokenizer, eos), short,
+        lambda row: OracleAgent(row_task("retail", row)), args.rollout_budget)
     assert len(short) >= 16 and not unsolved and len(solved) == len(short)
     assert max(len(e) for e in solved) < args.max_episode_tokens
 

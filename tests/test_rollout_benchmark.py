@@ -18,13 +18,14 @@ def test_scripts_rebuild_the_expert_episode_token_for_token():
 
     import envs
     from envs.tasks import get_task
-    from trainer.expert import ExpertBudgets, record_expert_episodes
+    from trainer.budget import EXPERT_BUDGET
+    from trainer.expert import record_expert_episodes
     from trainer.rendering import ChatRenderer
 
     tokenizer, eos = ru.load_tokenizer(str(ru.default_tiny_checkpoint()))
     (episode,), _ = record_expert_episodes(
         lambda: gymnasium.make(rb.ENV_ID, user="scripted"), ChatRenderer(tokenizer, eos), [{"task_id": "66"}],
-        lambda row: envs.OracleAgent(get_task("retail", row["task_id"]), "retail"), ExpertBudgets())
+        lambda row: envs.OracleAgent(get_task("retail", row["task_id"]), "retail"), EXPERT_BUDGET)
     (script,) = rb.scripts_from_expert([episode], None)
     completion = episode.token_ids[len(episode.prompt_ids):]
     replies, run = [], []

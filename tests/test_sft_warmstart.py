@@ -16,7 +16,7 @@ import pytest
 from transformers import AutoTokenizer
 
 import envs  # noqa: F401  (registers the ids)
-from trainer.expert import ExpertBudgets
+from trainer.budget import EXPERT_BUDGET
 from trainer.rendering import ChatRenderer
 from trainer.rollout import RolloutWorker
 
@@ -75,7 +75,7 @@ def test_sft_ids_and_mask_equal_what_the_rollout_worker_records(sft, tiny_checkp
 
         worker = RolloutWorker(partial(gymnasium.make, "SinkFlex/Tau2Retail-v0"),
                                ChatRenderer(tokenizer, [tokenizer.eos_token_id]), Replay(turns),
-                               ExpertBudgets())
+                               EXPERT_BUDGET)
         (episode,) = worker.run([{"task_id": task["task_id"]}])
         assert episode.reason == "complete" and episode.reward == 1.0
         assert episode.token_ids == ids
@@ -152,8 +152,10 @@ def test_bad_input_fails_before_training_and_writes_nothing(tiny_checkpoint, tmp
     out = tmp_path / "run"
     assert "unknown retail task ids: nope, 9999" in fails_with(
         capsys, *model, "--task_ids", "105", "nope", "9999", "--output_dir", str(out))
-    # An env whose turn limit no expert episode fits in: nothing is solvable.
+    # A turn limit no expert episode fits in: nothing is solvable. It is set once, as the budget's max_turns.
     assert "no expert-solvable task" in fails_with(
+        capsys, *model, "--task_ids", "105", "--max_turns", "1", "--output_dir", str(out))
+    assert "set it once" in fails_with(
         capsys, *model, "--task_ids", "105", "--env_kwargs", '{"user": "scripted", "max_turns": 1}',
         "--output_dir", str(out))
     no_template = tmp_path / "no-template"

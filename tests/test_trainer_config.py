@@ -62,3 +62,40 @@ def test_all_refused_fields_are_named_in_one_error(tmp_path):
     message = str(error.value)
     assert "max_completion_length=16" in message and "mask_truncated_completions=True" in message
     assert "mask_truncated_episodes" in message and len(message.splitlines()) == 1  # recipes show the first line
+
+
+def test_the_rollout_budget_is_one_typed_validated_object(tmp_path):
+    """The config's budget fields become one `RolloutBudget`; its checks are the config's; `RolloutWorker` takes
+    nothing else."""
+    from trainer.budget import RolloutBudget
+    from trainer.rollout import RolloutWorker
+
+    args = MultiTurnGRPOConfig(output_dir=str(tmp_path), report_to=[], use_cpu=True, max_turns=5,
+                               max_new_tokens_per_turn=32, max_episode_tokens=512, env_workers=3)
+    assert args.rollout_budget == RolloutBudget(5, 32, 512, "end", 120.0, 3)
+    for bad, message in (({"max_turns": 0}, "max_turns must be >= 1"),
+                         ({"max_new_tokens_per_turn": 512, "max_episode_tokens": 512}, "must be below"),
+                         ({"turn_truncation": "later"}, "turn_truncation must be one of")):
+        with pytest.raises(ValueError, match=message):
+            MultiTurnGRPOConfig(output_dir=str(tmp_path), report_to=[], use_cpu=True, **bad)
+        with pytest.raises(ValueError, match=message):
+            dataclasses.replace(RolloutBudget(), **bad)
+    with pytest.raises(TypeError, match="takes a RolloutBudget"):
+        RolloutWorker(lambda: None, None, None, args)
+
+
+def test_the_turn_limit_is_set_once_and_reaches_the_tau2_envs(tmp_path):
+    """SinkFlex's tau2 envs get the budget's max_turns as their own turn limit; setting it in env_kwargs too is an
+    error; other envs' kwargs are left alone."""
+    import envs  # noqa: F401  (registers the ids)
+    from trainer.budget import RolloutBudget
+
+    budget = RolloutBudget(max_turns=6)
+    assert budget.env_kwargs("SinkFlex/Tau2Retail-v0", {"user": "scripted"}) == {"user": "scripted", "max_turns": 6}
+    assert budget.env_kwargs("SinkFlex/ToyTool-v0", {"max_turns": 2}) == {"max_turns": 2}
+    assert budget.env_factory("SinkFlex/Tau2Retail-v0", {"user": "scripted"})().unwrapped.max_turns == 6
+    with pytest.raises(ValueError, match="set it once"):
+        budget.env_kwargs("SinkFlex/Tau2Telecom-v0", {"max_turns": 6})
+    with pytest.raises(ValueError, match="set it once"):
+        MultiTurnGRPOConfig(output_dir=str(tmp_path), report_to=[], use_cpu=True, env_id="SinkFlex/Tau2Retail-v0",
+                            env_kwargs={"max_turns": 30}, max_turns=30)

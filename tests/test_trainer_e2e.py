@@ -157,7 +157,7 @@ def test_trains_with_sink_flex_attention(tiny_checkpoint, tmp_path):
 
     import modeling_sinkmoe
 
-    assert AttentionInterface._global_mapping["sink_flex"] is modeling_sinkmoe.attention.sink_flex_attention_forward
+    assert AttentionInterface._global_mapping["sink_flex"] is modeling_sinkmoe.sink_flex.sink_flex_attention_forward
     model, tok = load(tiny_checkpoint, attn="sink_flex")
     args = config(tmp_path, learning_rate=5e-2)
     trainer = MultiTurnGRPOTrainer(model, args, env_factory=toy_env, train_dataset=envs.toy_tasks(8),

@@ -86,7 +86,7 @@ def make_worker(tokenizer, env_cls, replies, tmp_path, **overrides):
                                num_generations=2, **settings)
     renderer = ChatRenderer(tokenizer, [tokenizer.eos_token_id])
     policy = ScriptedPolicy(tokenizer, replies)
-    return RolloutWorker(env_cls, renderer, policy, args), policy
+    return RolloutWorker(env_cls, renderer, policy, args.rollout_budget), policy
 
 
 def test_tool_call_then_user_turns_token_in_token_out(tokenizer, tmp_path):
@@ -259,7 +259,8 @@ def test_other_template_families(tokenizer, tmp_path, family):
     args = MultiTurnGRPOConfig(output_dir=str(tmp_path), report_to=[], use_cpu=True, per_device_train_batch_size=2,
                                num_generations=2, max_new_tokens_per_turn=64)
     policy = ScriptedPolicy(tok, [call, text, text])
-    worker = RolloutWorker(DualControlEnv, ChatRenderer(tok, tok.convert_tokens_to_ids(ends)), policy, args)
+    worker = RolloutWorker(DualControlEnv, ChatRenderer(tok, tok.convert_tokens_to_ids(ends)), policy,
+                           args.rollout_budget)
     (e,) = worker.run([{"task_id": "t"}])
     assert (e.reason, e.turns, e.error) == ("complete", 3, None)
     assert e.messages[2]["tool_calls"][0]["function"] == {"name": "lookup", "arguments": {"query": "capital"}}
@@ -284,3 +285,20 @@ def test_sampling_logprobs_line_up_with_the_tokens(tokenizer, tmp_path):
     sampled = [lp for lp, m in zip(e.logprobs, e.env_mask, strict=True) if m]
     assert sampled == [-0.5 - i for i in range(n)] * 2
     assert all(lp == 0.0 for lp, m in zip(e.logprobs, e.env_mask, strict=True) if not m)
+
+
+def test_a_tau2_env_ends_an_episode_at_the_budgets_turn_limit_and_grades_it(tokenizer):
+    """The env receives the budget's max_turns: an expert cut short ends with reason max_turns (as the budget's own
+    cut would) but graded by the env, here with partial credit for the gold actions it reached."""
+    import envs
+    from envs.tasks import get_task
+    from trainer.budget import RolloutBudget
+    from trainer.expert import record_expert_episodes
+
+    budget = RolloutBudget(max_turns=3, max_new_tokens_per_turn=1024, max_episode_tokens=32768)
+    factory = budget.env_factory("SinkFlex/Tau2Retail-v0", {"user": "scripted", "reward_shaping": "actions"})
+    solved, (e,) = record_expert_episodes(factory, ChatRenderer(tokenizer, [tokenizer.eos_token_id]),
+                                          [{"task_id": "66"}], lambda row: envs.OracleAgent(get_task("retail", "66")),
+                                          budget)
+    assert not solved and (e.reason, e.turns, e.task_reward) == ("max_turns", 3, 0.0)
+    assert 0.0 < e.reward < 0.5 and e.info["gold_actions_matched"] >= 1

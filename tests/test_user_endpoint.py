@@ -6,6 +6,7 @@ import json
 import logging
 import subprocess
 import sys
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 
@@ -15,11 +16,13 @@ from transformers import AutoTokenizer, TrainerCallback
 
 import envs
 from envs.tasks import get_task
-from trainer.expert import ExpertBudgets, record_expert_episodes
+from trainer.budget import EXPERT_BUDGET
+from trainer.expert import record_expert_episodes
 from trainer.rendering import ChatRenderer
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import grpo_retail  # noqa: E402
 import recipe_utils as ru  # noqa: E402
@@ -69,7 +72,7 @@ def oracle_episodes(renderer, api_base, rows, budgets=None, **user):
     factory = partial(gymnasium.make, "SinkFlex/Tau2Retail-v0", user="openai", **user)
     solved, unsolved = record_expert_episodes(factory, renderer, rows,
                                               lambda row: envs.OracleAgent(get_task("retail", row["task_id"])),
-                                              budgets or ExpertBudgets(max_turns=12, env_timeout_s=30))
+                                              budgets or replace(EXPERT_BUDGET, max_turns=12, env_timeout_s=30))
     return {e.row["task_id"]: e for e in solved + unsolved}
 
 
@@ -102,7 +105,7 @@ def test_a_user_endpoint_fault_ends_only_its_episode_with_a_clear_reason(fault, 
 def test_a_slow_but_bounded_user_is_waited_for_not_timed_out_by_the_env_pool(chat_server, renderer):
     # The env pool's watchdog (0.5 s) is shorter than one user call (1.2 s): the env adds its user's own bound.
     _, api_base = chat_server(fault="slow", delay=1.2)
-    budgets = ExpertBudgets(max_turns=12, env_timeout_s=0.5)
+    budgets = replace(EXPERT_BUDGET, max_turns=12, env_timeout_s=0.5)
     (episode,) = oracle_episodes(renderer, api_base, [{"task_id": HEALTHY}], budgets, timeout_s=5).values()
     assert (episode.reason, episode.reward) == ("complete", 1.0), episode.error
 

@@ -14,7 +14,8 @@ from dataclasses import dataclass, field, fields
 import torch
 from trl import GRPOConfig
 
-TURN_TRUNCATION_MODES = ("end", "continue")
+from trainer.budget import RolloutBudget
+
 ACTION_FORMATS = ("tools", "text")
 
 # Every field GRPOConfig adds to TrainingArguments is in exactly one of the two tables below, so that a TRL setting
@@ -79,11 +80,12 @@ KEPT_GRPO_FIELDS: tuple[str, ...] = (
 
 @dataclass
 class MultiTurnGRPOConfig(GRPOConfig):
-    # Budgets. They replace TRL's `max_completion_length` (refused when set): TRL applies it to each generate call,
-    # which here is one turn, so it is set from `max_new_tokens_per_turn`.
+    # Budgets (`rollout_budget`). They replace TRL's `max_completion_length` (refused when set): TRL applies it to
+    # each generate call, which here is one turn, so it is set from `max_new_tokens_per_turn`.
     max_turns: int = field(
         default=8,
-        metadata={"help": "Agent turns per episode; an episode still running after this many is truncated."},
+        metadata={"help": "Agent turns per episode; an episode still running after this many is truncated. SinkFlex's "
+                  "tau2 envs receive it as their own turn limit (so they grade the episode they end)."},
     )
     max_new_tokens_per_turn: int = field(
         default=256,
@@ -186,7 +188,8 @@ class MultiTurnGRPOConfig(GRPOConfig):
         default=None,
         metadata={
             "help": "Keyword arguments for `gymnasium.make(env_id, ...)`: domain, split, user simulator "
-            "(`user='scripted'|'hf'|'openai'` and its settings), the env's own turn limit. A JSON string is accepted."
+            "(`user='scripted'|'hf'|'openai'` and its settings). A JSON string is accepted. The turn limit of "
+            "SinkFlex's tau2 envs is `max_turns`, not set here."
         },
     )
     env_timeout_s: float | None = field(
@@ -235,11 +238,7 @@ class MultiTurnGRPOConfig(GRPOConfig):
         if isinstance(self.env_kwargs, str):
             self.env_kwargs = json.loads(self.env_kwargs)
         self.env_kwargs = dict(self.env_kwargs or {})
-        for name in ("max_turns", "max_new_tokens_per_turn", "max_episode_tokens", "env_workers"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.turn_truncation not in TURN_TRUNCATION_MODES:
-            raise ValueError(f"turn_truncation must be one of {TURN_TRUNCATION_MODES}, got {self.turn_truncation!r}")
+        self.rollout_budget.env_kwargs(self.env_id, self.env_kwargs)  # the budget's own checks, and env_kwargs'
         if self.action_format not in ACTION_FORMATS:
             raise ValueError(f"action_format must be one of {ACTION_FORMATS}, got {self.action_format!r}")
         if self.max_packed_tokens is not None and self.max_packed_tokens < 1:
@@ -250,11 +249,6 @@ class MultiTurnGRPOConfig(GRPOConfig):
             raise ValueError("log_episodes_steps must be >= 0 and reward_window >= 1")
         if self.remove_unused_columns:
             raise ValueError("remove_unused_columns must be False: whole dataset rows are passed to env.reset().")
-        if self.max_new_tokens_per_turn >= self.max_episode_tokens:
-            raise ValueError(
-                f"max_new_tokens_per_turn ({self.max_new_tokens_per_turn}) must be below max_episode_tokens "
-                f"({self.max_episode_tokens})"
-            )
         self.max_completion_length = self.max_new_tokens_per_turn
         # TRL's base config still defaults the deprecated `gradient_checkpointing` (True), which makes transformers
         # warn on every construction; resolve the alias as transformers would, without the warning.
@@ -268,6 +262,12 @@ class MultiTurnGRPOConfig(GRPOConfig):
             raise ValueError(f"dynamic_sampling refills whole groups on each process: per_device_train_batch_size x "
                              f"steps_per_generation ({local}) must be a multiple of num_generations "
                              f"({self.num_generations})")
+
+    @property
+    def rollout_budget(self) -> RolloutBudget:
+        """The rollout's bounds, from this config's budget fields (validated by `RolloutBudget`)."""
+        return RolloutBudget(self.max_turns, self.max_new_tokens_per_turn, self.max_episode_tokens,
+                             self.turn_truncation, self.env_timeout_s, self.env_workers)
 
     def _refuse_replaced_grpo_settings(self) -> None:
         """One ValueError naming every REFUSED_GRPO_FIELDS field set here, so a run never silently ignores one."""

@@ -91,7 +91,9 @@ class Episode:
     def task_reward(self) -> float:
         """The task's own grade: the env's `info["task_reward"]` when it shapes the reward it returns, else the reward.
         Success rates, evaluation rewards and claims use it; the (possibly shaped) `reward` feeds the advantages."""
-        value = self.info.get("task_reward") if self.reason in (COMPLETE, "env_truncated") else None
+        graded = self.reason in (COMPLETE, "env_truncated") or (
+            self.reason == "max_turns" and self.info.get("termination_reason") == "max_turns")  # the env's own cut
+        value = self.info.get("task_reward") if graded else None
         return float(value) if isinstance(value, int | float) and math.isfinite(value) else self.reward
 
     def counter(self, name: str, default: float = 0.0) -> float:

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
+from trainer.budget import EXPERT_BUDGET, RolloutBudget
 from trainer.episode import COMPLETE, Episode
 from trainer.rendering import ChatRenderer, RenderError
 from trainer.rollout import RolloutWorker
@@ -21,19 +21,6 @@ from trainer.rollout import RolloutWorker
 
 class ExpertError(ValueError):
     """No usable expert episode: unknown tasks, none solved, or a rendering that breaks the token stream."""
-
-
-@dataclass
-class ExpertBudgets:
-    """The `RolloutWorker` settings an expert run needs (a `MultiTurnGRPOConfig` has the same fields)."""
-
-    max_turns: int = 40
-    max_new_tokens_per_turn: int = 1024
-    max_episode_tokens: int = 32768
-    turn_truncation: str = "end"
-    env_timeout_s: float | None = 120.0
-    env_workers: int = 8
-    seed: int = 0
 
 
 class ExpertGenerate:
@@ -75,13 +62,14 @@ def _arguments(call: dict):
 
 
 def record_expert_episodes(env_factory: Callable[[], Any], renderer: ChatRenderer, rows: list[dict],
-                           make_agent: Callable[[dict], Any], budgets=None) -> tuple[list[Episode], list[Episode]]:
+                           make_agent: Callable[[dict], Any], budget: RolloutBudget = EXPERT_BUDGET,
+                           ) -> tuple[list[Episode], list[Episode]]:
     """Run the expert on every row: `(solved, unsolved)` episodes; solved = complete with reward 1.
 
     A rendering problem (the template cannot carry the expert's turns token for token) raises `ExpertError`.
     """
     policy = ExpertGenerate(renderer, make_agent)
-    worker = RolloutWorker(env_factory, renderer, policy, budgets or ExpertBudgets())
+    worker = RolloutWorker(env_factory, renderer, policy, budget)
     policy.worker = worker
     try:
         episodes = worker.run(rows)

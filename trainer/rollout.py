@@ -19,6 +19,7 @@ from typing import Any
 
 import torch
 
+from trainer.budget import RolloutBudget
 from trainer.episode import COMPLETE, FAILURES, Episode
 from trainer.rendering import ChatRenderer
 
@@ -72,16 +73,19 @@ def failure_reason(status: str, value: Any) -> str:
 class RolloutWorker:
     """Owns the env pool and the agent loop. `generate` is the trainer's batched single-turn generate."""
 
-    def __init__(self, env_factory: Callable[[], Any], renderer: ChatRenderer, generate: GenerateFn, args,
-                 accelerator=None, first_env: Any = None):
-        self.env_factory, self.renderer, self.generate, self.args = env_factory, renderer, generate, args
+    def __init__(self, env_factory: Callable[[], Any], renderer: ChatRenderer, generate: GenerateFn,
+                 budget: RolloutBudget, seed: int = 0, accelerator=None, first_env: Any = None):
+        if not isinstance(budget, RolloutBudget):
+            raise TypeError(f"RolloutWorker takes a RolloutBudget (e.g. MultiTurnGRPOConfig.rollout_budget), got "
+                            f"{type(budget).__name__}")
+        self.env_factory, self.renderer, self.generate, self.budget = env_factory, renderer, generate, budget
         self.accelerator = accelerator
         self.pool: list[Any] = [first_env] if first_env is not None else []
         self.live: list[Episode] = []  # the episodes of the generate call in flight (an expert policy reads them)
         self.generate_calls = 0  # per process; equal on every process by construction (tests check it)
         self.padded_prompts = 0
-        self._timeout = args.env_timeout_s
-        self._seed = args.seed * 1_000_003 + (accelerator.process_index if accelerator else 0) * 7919
+        self._timeout = budget.env_timeout_s
+        self._seed = seed * 1_000_003 + (accelerator.process_index if accelerator else 0) * 7919
 
     def run(self, rows: list[dict[str, Any]]) -> list[Episode]:
         reset_caches = getattr(self.generate, "reset", None)  # KV caches are valid for one batch (fixed weights)
@@ -98,7 +102,7 @@ class RolloutWorker:
         while len(self.pool) < len(rows):
             self.pool.append(self.env_factory())
         envs = self.pool[: len(rows)]
-        self._timeout = self._env_time_limit(envs[0]) if envs else self.args.env_timeout_s
+        self._timeout = self._env_time_limit(envs[0]) if envs else self.budget.env_timeout_s
         self._reset(episodes, envs)
         while (n := self.global_max(sum(not e.done for e in episodes))) > 0:
             live = [(e, env) for e, env in zip(episodes, envs, strict=True) if not e.done]
@@ -115,9 +119,9 @@ class RolloutWorker:
         """`env_timeout_s` plus the time the env says its user simulator may take (`user_time_limit_s`, e.g. an
         endpoint's timeout times its attempts): a slow but bounded user call fails by its own error, not here."""
         user_limit = getattr(getattr(env, "unwrapped", env), "user_time_limit_s", None)
-        if self.args.env_timeout_s is None or not isinstance(user_limit, int | float):
-            return self.args.env_timeout_s
-        return self.args.env_timeout_s + user_limit
+        if self.budget.env_timeout_s is None or not isinstance(user_limit, int | float):
+            return self.budget.env_timeout_s
+        return self.budget.env_timeout_s + user_limit
 
     def global_max(self, n: int) -> int:
         """`n`'s maximum over processes (every process calls it at the same point)."""
@@ -130,7 +134,7 @@ class RolloutWorker:
         for e, env in zip(episodes, envs, strict=True):
             self._seed += 1
             calls.append(lambda env=env, e=e, seed=self._seed: env.reset(seed=seed, options=e.row))
-        for e, (status, value) in zip(episodes, call_all(calls, self._timeout, self.args.env_workers), strict=True):
+        for e, (status, value) in zip(episodes, call_all(calls, self._timeout, self.budget.env_workers), strict=True):
             if status != "ok":
                 e.prompt_ids = self.renderer.end_of_turn_ids[:1]
                 e.finish(failure_reason(status, value), error=f"reset: {value!r}")
@@ -149,7 +153,7 @@ class RolloutWorker:
                 e.prompt_ids = self.renderer.end_of_turn_ids[:1]
                 e.finish("render_error", error=f"reset: {exc!r}")
                 continue
-            if len(e) >= self.args.max_episode_tokens:
+            if len(e) >= self.budget.max_episode_tokens:
                 e.finish("max_episode_tokens", error="the reset observation alone fills the token budget")
 
     def _sample_turn(self, live: list[Episode], n: int, episodes: list[Episode]) -> list[dict | None]:
@@ -166,14 +170,14 @@ class RolloutWorker:
 
     def _take_reply(self, e: Episode, ids: list[int], logprobs: list[float] | None) -> dict | None:
         prefix = e.token_ids
-        room = self.args.max_episode_tokens - len(e)
+        room = self.budget.max_episode_tokens - len(e)
         if len(ids) > room:
             e.add_sampled(ids[:room], None if logprobs is None else logprobs[:room])
             e.finish("max_episode_tokens")
             return None
         e.add_sampled(ids, logprobs)
         e.closed = bool(ids) and ids[-1] in self.renderer.end_of_turn_ids
-        if not e.closed and self.args.turn_truncation == "end":
+        if not e.closed and self.budget.turn_truncation == "end":
             e.finish("max_new_tokens_per_turn")
             return None
         try:
@@ -186,7 +190,7 @@ class RolloutWorker:
 
     def _step(self, batch: list[tuple[Episode, Any, dict]]) -> None:
         calls = [lambda env=env, a=a: env.step(a) for _, env, a in batch]
-        results = call_all(calls, self._timeout, self.args.env_workers)
+        results = call_all(calls, self._timeout, self.budget.env_workers)
         for (e, _, _), (status, value) in zip(batch, results, strict=True):
             if status != "ok":
                 e.finish(failure_reason(status, value), error=f"step: {value!r}")
@@ -202,9 +206,12 @@ class RolloutWorker:
             return
         e.messages += observation
         if terminated or truncated:
-            e.finish(COMPLETE if terminated else "env_truncated", reward)
+            # an env that ends the episode at the budget's turn limit (it was handed the limit) ends it as the
+            # budget would, but graded
+            at_limit = truncated and e.info.get("termination_reason") == "max_turns" and e.turns >= self.budget.max_turns
+            e.finish(COMPLETE if terminated else "max_turns" if at_limit else "env_truncated", reward)
             return
-        if e.turns >= self.args.max_turns:
+        if e.turns >= self.budget.max_turns:
             e.finish("max_turns")
             return
         try:
@@ -213,7 +220,7 @@ class RolloutWorker:
             e.finish("render_error", error=repr(exc))
             return
         closer = [] if e.closed else [end_of_turn]
-        if len(e) + len(closer) + len(suffix) + 1 > self.args.max_episode_tokens:
+        if len(e) + len(closer) + len(suffix) + 1 > self.budget.max_episode_tokens:
             e.finish("max_episode_tokens")
             return
         e.add_context(closer + suffix)

@@ -20,7 +20,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import gymnasium
 from datasets import Dataset, IterableDataset
 from transformers import PrinterCallback, ProgressCallback
 from trl import GRPOTrainer
@@ -85,7 +84,8 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
         args: a `MultiTurnGRPOConfig`.
         env_factory: zero-argument callable returning a Gymnasium env following the environment protocol
             (DESIGN.md); one env per concurrent rollout, pooled and reset between batches. If None,
-            `gymnasium.make(args.env_id, **args.env_kwargs)`.
+            `gymnasium.make(args.env_id, **args.env_kwargs)`, with the budget's `max_turns` for SinkFlex's tau2
+            envs (`trainer.budget.RolloutBudget.env_factory`).
         train_dataset / eval_dataset: rows passed to `env.reset(options=row)` (e.g. a `task_id` column).
         processing_class, callbacks, optimizers, peft_config: as for `GRPOTrainer`.
 
@@ -117,7 +117,7 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
         _check_dataset("eval_dataset", eval_dataset)
         if env_factory is None and args.env_id.startswith("SinkFlex/"):
             importlib.import_module("envs")  # registers the SinkFlex/* Gymnasium ids
-        self.env_factory = env_factory or functools.partial(gymnasium.make, args.env_id, **args.env_kwargs)
+        self.env_factory = env_factory or args.rollout_budget.env_factory(args.env_id, args.env_kwargs)
         first_env = self.env_factory()  # fail fast on a broken factory; seeds the pool
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*'rollout_func'.*experimental", category=UserWarning)
@@ -138,8 +138,8 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
             generate = CachedGenerate(functools.partial(adapter.generation_model, self), adapter.generation_config(self),
                                       adapter.end_of_turn_ids(self), args.max_cached_tokens, batched=generate,
                                       min_prompt_tokens=args.kv_cache_min_prompt_tokens)
-        self.rollout_worker = RolloutWorker(self.env_factory, self.renderer, generate, args, self.accelerator,
-                                            first_env=first_env)
+        self.rollout_worker = RolloutWorker(self.env_factory, self.renderer, generate, args.rollout_budget, args.seed,
+                                            self.accelerator, first_env=first_env)
         self.update_packer = UpdatePacker(args.max_packed_tokens, args.share_prefixes) if args.pack_updates else None
         adapter.silence_unscored_warning()  # the rollout worker logs one line per failed episode instead
         self.dynamic_sampler = None

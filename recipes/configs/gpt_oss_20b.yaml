@@ -31,8 +31,7 @@ train_split: train
 eval_split: test
 
 env_id: SinkFlex/Tau2Retail-v0
-env_kwargs: {user: openai, model: openai/gpt-oss-120b, provider: openai, api_base: "http://localhost:8001/v1",
-             max_turns: 30}
+env_kwargs: {user: openai, model: openai/gpt-oss-120b, provider: openai, api_base: "http://localhost:8001/v1"}
 max_turns: 30
 max_new_tokens_per_turn: 2048
 max_episode_tokens: 32768

@@ -28,8 +28,7 @@ train_split: train
 eval_split: test
 
 env_id: SinkFlex/Tau2Retail-v0
-env_kwargs: {user: openai, model: Qwen/Qwen3-32B, provider: openai, api_base: "http://localhost:8001/v1",
-             max_turns: 30}
+env_kwargs: {user: openai, model: Qwen/Qwen3-32B, provider: openai, api_base: "http://localhost:8001/v1"}
 max_turns: 30
 max_new_tokens_per_turn: 1024
 max_episode_tokens: 32768
