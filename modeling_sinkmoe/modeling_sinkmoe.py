@@ -267,7 +267,9 @@ class SinkMoeModel(SinkMoePreTrainedModel):
         a sliding-window cache would evict, so every layer keeps full keys then (masks still bound the attention)."""
         return DynamicCache() if self.config.visible_prefix_length else DynamicCache(config=self.config)
 
-    def _masks(self, inputs_embeds, attention_mask, cache, position_ids) -> dict:
+    def layer_masks(self, inputs_embeds, attention_mask, cache, position_ids) -> dict:
+        """The attention mask of each layer type, built by the registered mask functions of the attention in use
+        (SinkFlexMasks for sink_flex, tensors for eager); a dict passed in (e.g. by `generate`) is kept."""
         if isinstance(attention_mask, dict):  # already built, e.g. by `generate`
             return attention_mask
         kw = {"config": self.config, "inputs_embeds": inputs_embeds, "attention_mask": attention_mask, "cache": cache,
@@ -307,7 +309,7 @@ class SinkMoeModel(SinkMoePreTrainedModel):
             past = cache.get_seq_length() if cache is not None else 0
             position_ids = torch.arange(inputs_embeds.shape[1], device=inputs_embeds.device)[None] + past
 
-        masks = self._masks(inputs_embeds, attention_mask, cache, position_ids)
+        masks = self.layer_masks(inputs_embeds, attention_mask, cache, position_ids)
         position_embeddings = self.rotary_emb(inputs_embeds, position_ids)
         hidden_states = inputs_embeds
         for layer, layer_type in zip(self.layers, self.config.layer_types, strict=True):

@@ -223,7 +223,7 @@ def test_sinkmoe_sliding_mask_is_recognized_as_window_plus_prefix():
     model = SinkMoeForCausalLM(config).model
     model.set_attn_implementation("sink_flex")
     embeds = torch.zeros(1, 30, 16)
-    masks = model._masks(embeds, None, None, torch.arange(30)[None])
+    masks = model.layer_masks(embeds, None, None, torch.arange(30)[None])
     sliding = masks["sliding_attention"]
     assert sliding.analytic and (sliding.window, sliding.prefix) == (6, 4)
     assert torch.equal(_evaluate(VisiblePrefix(4), 30, 30) | _evaluate(

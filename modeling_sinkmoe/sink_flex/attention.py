@@ -89,6 +89,8 @@ def _kernel_choice(module: torch.nn.Module) -> str:
 
 
 def select_kernel(choice: str, query: torch.Tensor, needs_grad: bool) -> str:
+    """``flex`` or ``blockwise`` for a call (the fused SDPA path is taken before, where the mask allows it):
+    ``auto`` is flex on CUDA except for decoding, blockwise on CPU; a forced choice runs as forced."""
     device = query.device.type
     if device not in SUPPORTED_DEVICES:
         raise ValueError(f"sink_flex: unsupported device {query.device} (supported: {', '.join(SUPPORTED_DEVICES)})")
