@@ -1,9 +1,11 @@
 """Attention-kernel speed: sink_flex with sinks, sink_flex without, and PyTorch's SDPA (no sinks), same shapes.
 
     python benchmarks/attention_speed.py --lengths 1024 2048 4096 8192 --heads 8 --kv-heads 2 --head-dim 32
+    python benchmarks/attention_speed.py --decode --lengths 1024 8192 --heads 9 --kv-heads 3 --head-dim 64
 
 One forward + backward of the attention function alone (q/k/v require grad, the loss is sum(out^2)) per point, best
-of `--repeats`, fp32. SDPA has no sink term, so its time is the floor a sink kernel is measured against: the table's
+of `--repeats`, fp32; with `--decode`, one decode step instead (one query over the cached keys, no grad, the mean of
+50 steps). SDPA has no sink term, so its time is the floor a sink kernel is measured against: the table's
 ratio is sink_flex-with-sinks time over SDPA time. Sliding layers (`--window`) have no fused SDPA path (a dense mask
 would be S x S), so only full causal attention is timed here. Not a test: run it on an otherwise idle machine.
 """
@@ -50,6 +52,38 @@ def point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: int, s
             "no_sinks_over_sdpa": round(times["sink_flex_no_sinks"] / times["sdpa"], 2)}
 
 
+def decode_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: int, batch: int, steps: int = 50,
+                 seed: int = 0) -> dict:
+    """One decode step (one query over `length` cached keys, no grad), `steps` times per timing: sink_flex with and
+    without sinks against SDPA without (a single query sees every key: `is_causal=False`)."""
+    from modeling_sinkmoe import sink_flex
+
+    g = torch.Generator().manual_seed(seed)
+    q = torch.randn(batch, heads, 1, head_dim, generator=g)
+    k, v = (torch.randn(batch, kv_heads, length, head_dim, generator=g) for _ in range(2))
+    sinks, scale, gqa = torch.randn(heads, generator=g), head_dim**-0.5, heads != kv_heads
+
+    def repeat(fn):
+        def run():
+            with torch.no_grad():
+                for _ in range(steps):
+                    fn()
+        return run
+
+    def ours(s_aux):
+        sink_flex.sink_flex_attention_forward(torch.nn.Module(), q, k, v, None, scaling=scale, s_aux=s_aux)
+
+    def sdpa():
+        F.scaled_dot_product_attention(q, k, v, is_causal=False, scale=scale, enable_gqa=gqa)
+
+    times = {"sdpa": _time(repeat(sdpa), repeats) / steps,
+             "sink_flex_no_sinks": _time(repeat(lambda: ours(None)), repeats) / steps,
+             "sink_flex_sinks": _time(repeat(lambda: ours(sinks)), repeats) / steps}
+    return {"length": length, "batch": batch, **{k: round(t * 1e3, 4) for k, t in times.items()},
+            "sinks_over_sdpa": round(times["sink_flex_sinks"] / times["sdpa"], 2),
+            "no_sinks_over_sdpa": round(times["sink_flex_no_sinks"] / times["sdpa"], 2)}
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--lengths", nargs="+", type=int, default=[1024, 2048, 4096])
@@ -57,13 +91,30 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--kv-heads", type=int, default=2)
     parser.add_argument("--head-dim", type=int, default=32)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--decode", action="store_true", help="time decode steps (one query, no grad) instead")
+    parser.add_argument("--batch", type=int, default=1, help="with --decode: sequences decoded together")
     args = parser.parse_args(argv)
-    if args.heads % args.kv_heads or min(args.lengths) < 1 or args.repeats < 1:
-        parser.error("heads must be a multiple of kv-heads; lengths and repeats must be >= 1")
+    if args.heads % args.kv_heads or min(args.lengths) < 1 or args.repeats < 1 or args.batch < 1:
+        parser.error("heads must be a multiple of kv-heads; lengths, repeats and batch must be >= 1")
+    if args.decode:
+        return _report_decode(args)
     rows = [point(n, args.heads, args.kv_heads, args.head_dim, args.repeats) for n in args.lengths]
     print(f"heads {args.heads} / kv {args.kv_heads}, head_dim {args.head_dim}, fp32, {torch.get_num_threads()} threads;"
           f" fwd+bwd seconds (best of {args.repeats})")
     print("| tokens | sdpa (no sinks) | sink_flex, no sinks | sink_flex, sinks | sinks / sdpa |")
+    print("|---|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['length']} | {r['sdpa']:.3f} | {r['sink_flex_no_sinks']:.3f} | {r['sink_flex_sinks']:.3f} | "
+              f"{r['sinks_over_sdpa']:.2f}x |")
+    print(json.dumps(rows))
+    return rows
+
+
+def _report_decode(args) -> list[dict]:
+    rows = [decode_point(n, args.heads, args.kv_heads, args.head_dim, args.repeats, args.batch) for n in args.lengths]
+    print(f"heads {args.heads} / kv {args.kv_heads}, head_dim {args.head_dim}, batch {args.batch}, fp32, "
+          f"{torch.get_num_threads()} threads; one decode step, ms (best of {args.repeats})")
+    print("| cached tokens | sdpa (no sinks) | sink_flex, no sinks | sink_flex, sinks | sinks / sdpa |")
     print("|---|---:|---:|---:|---:|")
     for r in rows:
         print(f"| {r['length']} | {r['sdpa']:.3f} | {r['sink_flex_no_sinks']:.3f} | {r['sink_flex_sinks']:.3f} | "

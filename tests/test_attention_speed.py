@@ -34,3 +34,23 @@ def test_times_each_variant_with_its_inputs_and_reports_them(capsys, monkeypatch
 def test_bad_shapes_are_refused():
     with pytest.raises(SystemExit):
         attention_speed.main(["--heads", "3", "--kv-heads", "2"])
+
+
+def test_decode_steps_time_one_query_over_the_cached_keys(capsys, monkeypatch):
+    """`--decode`: every variant sees one query per sequence over all cached keys, without grad."""
+    from modeling_sinkmoe import sink_flex
+
+    calls, real = [], sink_flex.sink_flex_attention_forward
+
+    def spy(module, q, k, v, mask, s_aux=None, **kwargs):
+        import torch
+
+        calls.append((tuple(q.shape), tuple(k.shape), s_aux is not None, torch.is_grad_enabled()))
+        return real(module, q, k, v, mask, s_aux=s_aux, **kwargs)
+
+    monkeypatch.setattr(sink_flex, "sink_flex_attention_forward", spy)
+    (row,) = attention_speed.main(["--decode", "--lengths", "40", "--heads", "4", "--kv-heads", "2", "--head-dim", "8",
+                                   "--repeats", "1", "--batch", "3"])
+    assert set(calls) == {((3, 4, 1, 8), (3, 2, 40, 8), False, False), ((3, 4, 1, 8), (3, 2, 40, 8), True, False)}
+    assert len(calls) == 2 * 50 and row["batch"] == 3 and row["sdpa"] > 0
+    assert f"| 40 | {row['sdpa']:.3f} |" in capsys.readouterr().out
