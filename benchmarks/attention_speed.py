@@ -47,7 +47,12 @@ def point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: int, s
 
     times = {"sdpa": _time(sdpa, repeats), "sink_flex_no_sinks": _time(lambda: ours(None), repeats),
              "sink_flex_sinks": _time(lambda: ours(sinks), repeats)}
-    return {"length": length, **{k: round(t, 4) for k, t in times.items()},
+    return _row(length, times)
+
+
+def _row(length: int, times: dict[str, float], unit: float = 1.0, **extra) -> dict:
+    """One table row: the times (in seconds times `unit`) and each sink_flex variant's ratio to SDPA."""
+    return {"length": length, **extra, **{k: round(t * unit, 4) for k, t in times.items()},
             "sinks_over_sdpa": round(times["sink_flex_sinks"] / times["sdpa"], 2),
             "no_sinks_over_sdpa": round(times["sink_flex_no_sinks"] / times["sdpa"], 2)}
 
@@ -79,9 +84,7 @@ def decode_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats:
     times = {"sdpa": _time(repeat(sdpa), repeats) / steps,
              "sink_flex_no_sinks": _time(repeat(lambda: ours(None)), repeats) / steps,
              "sink_flex_sinks": _time(repeat(lambda: ours(sinks)), repeats) / steps}
-    return {"length": length, "batch": batch, **{k: round(t * 1e3, 4) for k, t in times.items()},
-            "sinks_over_sdpa": round(times["sink_flex_sinks"] / times["sdpa"], 2),
-            "no_sinks_over_sdpa": round(times["sink_flex_no_sinks"] / times["sdpa"], 2)}
+    return _row(length, times, unit=1e3, batch=batch)
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -96,25 +99,17 @@ def main(argv: list[str] | None = None) -> list[dict]:
     args = parser.parse_args(argv)
     if args.heads % args.kv_heads or min(args.lengths) < 1 or args.repeats < 1 or args.batch < 1:
         parser.error("heads must be a multiple of kv-heads; lengths, repeats and batch must be >= 1")
+    shape = f"heads {args.heads} / kv {args.kv_heads}, head_dim {args.head_dim}"
     if args.decode:
-        return _report_decode(args)
-    rows = [point(n, args.heads, args.kv_heads, args.head_dim, args.repeats) for n in args.lengths]
-    print(f"heads {args.heads} / kv {args.kv_heads}, head_dim {args.head_dim}, fp32, {torch.get_num_threads()} threads;"
-          f" fwd+bwd seconds (best of {args.repeats})")
-    print("| tokens | sdpa (no sinks) | sink_flex, no sinks | sink_flex, sinks | sinks / sdpa |")
-    print("|---|---:|---:|---:|---:|")
-    for r in rows:
-        print(f"| {r['length']} | {r['sdpa']:.3f} | {r['sink_flex_no_sinks']:.3f} | {r['sink_flex_sinks']:.3f} | "
-              f"{r['sinks_over_sdpa']:.2f}x |")
-    print(json.dumps(rows))
-    return rows
-
-
-def _report_decode(args) -> list[dict]:
-    rows = [decode_point(n, args.heads, args.kv_heads, args.head_dim, args.repeats, args.batch) for n in args.lengths]
-    print(f"heads {args.heads} / kv {args.kv_heads}, head_dim {args.head_dim}, batch {args.batch}, fp32, "
-          f"{torch.get_num_threads()} threads; one decode step, ms (best of {args.repeats})")
-    print("| cached tokens | sdpa (no sinks) | sink_flex, no sinks | sink_flex, sinks | sinks / sdpa |")
+        rows = [decode_point(n, args.heads, args.kv_heads, args.head_dim, args.repeats, args.batch)
+                for n in args.lengths]
+        print(f"{shape}, batch {args.batch}, fp32, {torch.get_num_threads()} threads; one decode step, ms "
+              f"(best of {args.repeats})")
+    else:
+        rows = [point(n, args.heads, args.kv_heads, args.head_dim, args.repeats) for n in args.lengths]
+        print(f"{shape}, fp32, {torch.get_num_threads()} threads; fwd+bwd seconds (best of {args.repeats})")
+    print(f"| {'cached tokens' if args.decode else 'tokens'} | sdpa (no sinks) | sink_flex, no sinks | sink_flex, sinks "
+          "| sinks / sdpa |")
     print("|---|---:|---:|---:|---:|")
     for r in rows:
         print(f"| {r['length']} | {r['sdpa']:.3f} | {r['sink_flex_no_sinks']:.3f} | {r['sink_flex_sinks']:.3f} | "

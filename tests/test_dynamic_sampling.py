@@ -10,7 +10,7 @@ from trainer.sampling import DynamicSampler, is_flat
 
 def episode(task_id: str, reward: float, reason: str = "complete") -> Episode:
     e = Episode(row={"task_id": task_id}, prompt_ids=[1])
-    e.finish(reason, reward)
+    e.finish(reason, reward, graded=reason == "complete")  # as the rollout finishes an episode the env ended
     return e
 
 

@@ -13,10 +13,9 @@ from dataclasses import dataclass
 from typing import Any
 
 TURN_TRUNCATION_MODES = ("end", "continue")
-# SinkFlex envs that take the budget's turn limit as their own `max_turns`: they then end a long episode with
-# tau2's grade (and partial credit, when shaped), where the rollout's own cut could only score it 0.
-TURN_LIMITED_ENV_IDS = frozenset({"SinkFlex/Tau2Retail-v0", "SinkFlex/Tau2Airline-v0", "SinkFlex/Tau2Mock-v0",
-                                  "SinkFlex/Tau2Telecom-v0"})
+# The env whose registered ids take the budget's turn limit as their own `max_turns`: it then ends a long episode
+# with tau2's grade (and partial credit, when shaped), where the rollout's own cut could only score it 0.
+TURN_LIMITED_ENTRY_POINT = "envs.tau2_env:Tau2Env"
 
 
 @dataclass(frozen=True)
@@ -44,10 +43,12 @@ class RolloutBudget:
             )
 
     def env_kwargs(self, env_id: str | None, env_kwargs: dict | None) -> dict:
-        """`env_kwargs` with this budget's turn limit for the envs that take one (`TURN_LIMITED_ENV_IDS`); a
+        """`env_kwargs` with this budget's turn limit for the SinkFlex ids of `TURN_LIMITED_ENTRY_POINT`; a
         `max_turns` of its own there is refused, so one number bounds an episode."""
+        from envs import ENV_IDS
+
         kwargs = dict(env_kwargs or {})
-        if env_id not in TURN_LIMITED_ENV_IDS:
+        if ENV_IDS.get(env_id, (None,))[0] != TURN_LIMITED_ENTRY_POINT:
             return kwargs
         if "max_turns" in kwargs:
             raise ValueError(f"env_kwargs sets max_turns ({kwargs['max_turns']}) for {env_id}; set it once, as the "

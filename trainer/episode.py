@@ -40,6 +40,7 @@ class Episode:
     closed: bool = True  # whether the last sampled turn ended with an end-of-turn token
     reason: str | None = None
     error: str | None = None
+    graded: bool = False  # the env ended the episode and graded it
 
     def __len__(self) -> int:
         return len(self.prompt_ids) + len(self.completion_ids)
@@ -72,8 +73,9 @@ class Episode:
         self.env_mask += [0] * len(ids)
         self.logprobs += [0.0] * len(ids)
 
-    def finish(self, reason: str, reward: float = 0.0, error: str | None = None) -> None:
-        """End the episode; a reward that is not a finite number scores 0 and is recorded as an error."""
+    def finish(self, reason: str, reward: float = 0.0, error: str | None = None, graded: bool = False) -> None:
+        """End the episode; a reward that is not a finite number scores 0 and is recorded as an error. `graded`: the
+        env ended it and graded it (its last info carries the grade)."""
         if self.done:
             return
         try:
@@ -82,7 +84,7 @@ class Episode:
             reward = math.nan
         if not math.isfinite(reward):
             error, reward = error or f"invalid reward {reward!r}", 0.0
-        self.done, self.reason, self.reward, self.error = True, reason, reward, error
+        self.done, self.reason, self.reward, self.error, self.graded = True, reason, reward, error, graded
         if not self.completion_ids:
             # TRL scores `completion_ids`; an episode that failed before sampling still needs one (masked) token.
             self.add_context(self.prompt_ids[-1:] or [0])
@@ -91,9 +93,7 @@ class Episode:
     def task_reward(self) -> float:
         """The task's own grade: the env's `info["task_reward"]` when it shapes the reward it returns, else the reward.
         Success rates, evaluation rewards and claims use it; the (possibly shaped) `reward` feeds the advantages."""
-        graded = self.reason in (COMPLETE, "env_truncated") or (
-            self.reason == "max_turns" and self.info.get("termination_reason") == "max_turns")  # the env's own cut
-        value = self.info.get("task_reward") if graded else None
+        value = self.info.get("task_reward") if self.graded else None
         return float(value) if isinstance(value, int | float) and math.isfinite(value) else self.reward
 
     def counter(self, name: str, default: float = 0.0) -> float:

@@ -206,10 +206,9 @@ class RolloutWorker:
             return
         e.messages += observation
         if terminated or truncated:
-            # an env that ends the episode at the budget's turn limit (it was handed the limit) ends it as the
-            # budget would, but graded
-            at_limit = truncated and e.info.get("termination_reason") == "max_turns" and e.turns >= self.budget.max_turns
-            e.finish(COMPLETE if terminated else "max_turns" if at_limit else "env_truncated", reward)
+            # an env handed the budget's turn limit truncates there: the budget's reason, the env's grade
+            at_limit = truncated and e.turns >= self.budget.max_turns
+            e.finish(COMPLETE if terminated else "max_turns" if at_limit else "env_truncated", reward, graded=True)
             return
         if e.turns >= self.budget.max_turns:
             e.finish("max_turns")
