@@ -30,6 +30,7 @@ __all__ = [
     "prefix_tree_structure",
     "structure",
     "tile_kinds",
+    "with_sink_block",
 ]
 
 Plan = list[tuple[int, int, list[tuple[int, int, bool]]]]  # (q0, q1, [(k0, k1, fully_visible), ...])
@@ -131,17 +132,24 @@ def tile_kinds(mask: SinkFlexMask, sink: bool, demote: bool, block: int) -> tupl
     """``(partial, full)`` [n_q, n_kv] bool over the keys plus the sink slot: which tiles flex visits with the
     mask_mod and which without it. ``demote`` (padding or an extra mask_mod) makes every visited tile partial."""
     any_vis, all_vis = (t.clone() for t in structure(mask, block, block))
-    kv_total = mask.kv_len + int(sink)
-    if -(-kv_total // block) > any_vis.shape[1]:  # the sink slot opens a new key block
-        any_vis, all_vis = (torch.nn.functional.pad(t, (0, 1)) for t in (any_vis, all_vis))
-    if kv_total % block:  # ragged last key block: the kernel's bounds and the mask_mod handle it
+    if sink:
+        any_vis, all_vis = with_sink_block(any_vis, all_vis, mask.kv_len, block)
+    if (mask.kv_len + int(sink)) % block:  # ragged last key block: the kernel's bounds and the mask_mod handle it
         all_vis[:, -1] = False
-    if sink:  # every query sees the sink; its block needs the mask_mod (it also holds padding slots or real keys)
-        any_vis[:, mask.kv_len // block] = True
-        all_vis[:, mask.kv_len // block] = False
     if demote:
         all_vis = torch.zeros_like(all_vis)
     return any_vis & ~all_vis, all_vis
+
+
+def with_sink_block(visited: torch.Tensor, full: torch.Tensor, kv_len: int, kv_block: int):
+    """``(visited, full)`` ``[..., n_q, n_kv]`` with the sink's key slot at index ``kv_len``: a key block more when the
+    slot opens one; every query visits the slot's block, with the mask_mod (the block also holds real keys or
+    padding)."""
+    grow = -(-(kv_len + 1) // kv_block) - visited.shape[-1]
+    visited, full = (torch.nn.functional.pad(t, (0, max(grow, 0))) for t in (visited, full))
+    visited[..., kv_len // kv_block] = True
+    full[..., kv_len // kv_block] = False
+    return visited, full
 
 
 def plan(any_vis: torch.Tensor, all_vis: torch.Tensor, q_block: int, kv_block: int, q_len: int, kv_len: int,

@@ -193,21 +193,16 @@ def inputs_from_block_mask(block_mask: BlockMask, batch_size: int, sink: bool) -
     """A user BlockMask: its tables (plus the sink slot), its ``(q_block, kv_block)`` sizes and its mask_mod as the
     extra; no causal structure added. Lengths: see :func:`check_lengths`."""
     q_len, kv_len = block_mask.seq_lengths
-    any_vis, full = blocks.block_mask_structure(block_mask)
-    partial = any_vis & ~full
+    visited, full = blocks.block_mask_structure(block_mask)
     q_block, kv_block = (int(size) for size in block_mask.BLOCK_SIZE)
     if sink:
-        n_kv = -(-(kv_len + 1) // kv_block)
-        pad = n_kv - partial.shape[-1]
-        partial, full = (torch.nn.functional.pad(t, (0, max(pad, 0))) for t in (partial, full))
-        partial[..., kv_len // kv_block] = True
-        full[..., kv_len // kv_block] = False
+        visited, full = blocks.with_sink_block(visited, full, kv_len, kv_block)
     device = block_mask.kv_num_blocks.device
     params = torch.tensor([UNCONSTRAINED_Q_OFFSET, 0, NO_WINDOW, 0, q_len, kv_len, kv_len if sink else -1],
                           dtype=torch.int32, device=device)
     rows = torch.tensor([[0, kv_len]], dtype=torch.int32, device=device).expand(batch_size, 2).contiguous()
     return FlexInputs(
-        blocks.flex_tables(partial & ~full, full), params, rows, block_mask.mask_mod, (q_block, kv_block)
+        blocks.flex_tables(visited & ~full, full), params, rows, block_mask.mask_mod, (q_block, kv_block)
     )
 
 
