@@ -2,7 +2,8 @@
 
 Each point runs in a fresh subprocess (so peaks don't leak between points and an OOM kills only that point): build
 the preset model from its config (random init, no hub), make ``[batch, length]`` random token ids, run forward +
-backward with ``labels``, and report peak memory during the steps minus memory before them (CPU: RSS via VmHWM, the
+backward with ``labels`` (``--lm-head fused``: through TRL's chunked LM head, as SFTTrainer and GRPOTrainer do), and
+report peak memory during the steps minus memory before them (CPU: RSS via VmHWM, the
 memory the OS had to give; CUDA: ``torch.cuda.max_memory_allocated``, bf16, after a compiling warm-up step), the
 median step time and tokens/s. OOM, timeouts and crashes are reported per point; the other points still run.
 Outputs in ``--out``: ``memory_benchmark.{json,csv,md,png}``; ``--numerics`` adds ``bench_numerics.py``'s
@@ -106,6 +107,7 @@ class Point:
     device: str = "cpu"
     checkpointing: bool = False  # activation checkpointing of the decoder layers
     experts: str | None = None  # experts implementation of MoE presets (None: transformers' choice)
+    lm_head: str = "model"  # step: model = the model's own `labels` loss; fused = TRL's chunked head (SFT's, GRPO's)
     status: str = "ok"  # ok | oom | timeout | unsupported: <why> | error: <message>
     peak_gb: float | None = None  # CPU: peak RSS during the step minus RSS before it; CUDA: max allocated minus before
     baseline_gb: float | None = None  # memory before the step (model, inputs, interpreter)
@@ -184,10 +186,16 @@ def run_point(point: Point, seed: int, steps: int) -> Point:
     model.train()
     if point.checkpointing:
         model.activation_checkpointing_enable()
+    head = {}
+    if point.lm_head == "fused":
+        from trl.trainer import add_fused_lm_head
+
+        add_fused_lm_head(model)
+        head = {"fused_lm_head": True}
     ids = torch.randint(0, model.config.vocab_size, (point.batch, point.length), device=point.device)
 
     def step():
-        model(input_ids=ids, labels=ids).loss.backward()
+        model(input_ids=ids, labels=ids, **head).loss.backward()
         model.zero_grad(set_to_none=False)  # keep grad buffers: later steps allocate what the first one did
 
     if point.device == "cuda":
@@ -370,12 +378,14 @@ def markdown(points: list[Point]) -> str:
 def markdown_steps(points: list[Point]) -> str:
     backends = list(dict.fromkeys(p.backend for p in points))
     lines = []
-    for preset, device, checkpointing in dict.fromkeys((p.preset, p.device, p.checkpointing) for p in points):
-        group = [p for p in points if (p.preset, p.device, p.checkpointing) == (preset, device, checkpointing)]
+    for key in dict.fromkeys((p.preset, p.device, p.checkpointing, p.experts, p.lm_head) for p in points):
+        preset, device, checkpointing, experts, lm_head = key
+        group = [p for p in points if (p.preset, p.device, p.checkpointing, p.experts, p.lm_head) == key]
         by = {(p.length * p.batch, p.backend): p for p in group}
         saving = "eager" in backends and "sink_flex" in backends
-        lines += [f"\n**{preset}** on {device}{', activation checkpointing' if checkpointing else ''}: "
-                  "peak memory GB / step s", ""]
+        setting = "".join([", activation checkpointing" if checkpointing else "",
+                           f", experts {experts}" if experts else "", ", TRL's fused LM head" if lm_head == "fused" else ""])
+        lines += [f"\n**{preset}** on {device}{setting}: peak memory GB / step s", ""]
         lines.append("| tokens | " + " | ".join(backends) + (" | sink_flex saving vs eager |" if saving else " |"))
         lines.append("|---" * (len(backends) + 1 + saving) + "|")
         for tokens in sorted({t for t, _ in by}):
@@ -476,7 +486,7 @@ def plan(args) -> list[Point]:
         for backend in args.backends:
             for length in args.lengths:
                 points.append(Point(preset, backend, length, args.batch, args.device, bool(args.gradient_checkpointing),
-                                    args.experts, status=unsupported(preset, backend) or "ok"))
+                                    args.experts, args.lm_head, status=unsupported(preset, backend) or "ok"))
     return points
 
 
@@ -511,7 +521,12 @@ def main(argv: list[str] | None = None) -> list[Point]:
     parser.add_argument("--lengths", nargs="+", type=int, default=[1024, 2048, 4096])
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
-    parser.add_argument("--experts", default=None, help="experts implementation: eager, batched_mm, grouped_mm")
+    parser.add_argument("--experts", default=None,
+                        help="experts implementation: eager, batched_mm, grouped_mm, grouped_mm_recompute")
+    parser.add_argument("--lm-head", choices=["model", "fused"], default="model",
+                        help="step: the model's own labels loss (transformers' models hold [tokens, vocab] logits; "
+                        "SinkMoe chunks it in training), or TRL's chunked fused head, which SFTTrainer and "
+                        "GRPOTrainer use")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--steps", type=int, default=1, help="training steps per point; the median is reported")
     parser.add_argument("--gradient-checkpointing", action=argparse.BooleanOptionalAction, default=None,

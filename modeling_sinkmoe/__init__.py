@@ -1,12 +1,14 @@
 """SinkMoe: a small gpt-oss-like MoE causal-LM family, and the `sink_flex` attention backend.
 
-Importing this package registers the `sinkmoe` model type with the Auto classes and the `sink_flex` attention
-backend with transformers' AttentionInterface / AttentionMaskInterface, for any model.
+Importing this package registers the `sinkmoe` model type with the Auto classes, the `sink_flex` attention
+backend with transformers' AttentionInterface / AttentionMaskInterface and the `grouped_mm_recompute` experts
+implementation with its ExpertsInterface, for any model.
 """
 
 from transformers import AutoConfig, AutoModel, AutoModelForCausalLM
 
-from . import sink_flex  # noqa: F401  (registers attn_implementation="sink_flex"; the backend lives in sink_flex/)
+from . import experts, sink_flex  # noqa: F401  (register experts_implementation="grouped_mm_recompute" and
+# attn_implementation="sink_flex"; the backend lives in sink_flex/)
 from .configuration_sinkmoe import SinkMoeConfig
 from .modeling_sinkmoe import SinkMoeForCausalLM, SinkMoeModel, SinkMoePreTrainedModel
 

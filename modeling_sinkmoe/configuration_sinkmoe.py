@@ -33,6 +33,8 @@ class SinkMoeConfig(PreTrainedConfig):
     router_aux_loss_coef (`float`): weight of the load-balancing loss added to the LM loss when
         `output_router_logits=True`.
     swiglu_alpha, swiglu_limit (`float`): sigmoid gain and clamp of the experts' clamped SwiGLU (gpt-oss's).
+    loss_chunk_size (`int`): scored tokens per chunk of the `labels` loss in training, which then returns no logits
+        (at most [chunk, vocab] logits exist at once); 0 computes and returns the full logits.
     """
 
     model_type = "sinkmoe"
@@ -70,6 +72,7 @@ class SinkMoeConfig(PreTrainedConfig):
     swiglu_alpha: float = 1.702
     swiglu_limit: float = 7.0
     router_aux_loss_coef: float = 0.001
+    loss_chunk_size: int = 1024
     output_router_logits: bool = False
     use_cache: bool = True
     tie_word_embeddings: bool = False
@@ -110,6 +113,8 @@ class SinkMoeConfig(PreTrainedConfig):
                 "num_key_value_heads",
                 f"{self.num_key_value_heads} does not divide num_attention_heads={self.num_attention_heads}",
             )
+        if self.loss_chunk_size < 0:
+            fail("loss_chunk_size", f"must be >= 0 (0: full logits), got {self.loss_chunk_size}")
         if self.head_dim % 2:
             fail("head_dim", f"must be even for rotary embeddings, got {self.head_dim}")
 

@@ -11,6 +11,7 @@ from collections.abc import Callable
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 from transformers import initialization as init
 from transformers.cache_utils import Cache, DynamicCache
 from transformers.generation import GenerationMixin
@@ -323,6 +324,33 @@ class SinkMoeModel(SinkMoePreTrainedModel):
         return MoeModelOutputWithPast(last_hidden_state=self.norm(hidden_states), cache=cache)
 
 
+def _chunk_nll(hidden: torch.Tensor, weight: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    return F.cross_entropy(F.linear(hidden, weight).float(), targets, reduction="sum")
+
+
+def chunked_causal_lm_loss(hidden_states: torch.Tensor, weight: torch.Tensor, labels: torch.Tensor, chunk: int,
+                           num_items_in_batch: torch.Tensor | int | None = None, ignore_index: int = -100,
+                           shift_labels: torch.Tensor | None = None, **kwargs) -> torch.Tensor:
+    """transformers' causal-LM loss (`ForCausalLMLoss`: shifted labels, fp32 cross-entropy, mean over scored tokens
+    or sum / `num_items_in_batch`) computed `chunk` scored tokens at a time, each chunk's logits recomputed in
+    backward instead of saved, so at most [chunk, vocab] logits exist. Liger's fused linear cross-entropy does this
+    in Triton; this plain-PyTorch form runs on CPU and needs no extra dependency."""
+    if shift_labels is None:
+        shift_labels = F.pad(labels, (0, 1), value=ignore_index)[..., 1:]
+    targets = shift_labels.reshape(-1).to(hidden_states.device)
+    scored = targets != ignore_index
+    hidden, targets = hidden_states.reshape(-1, hidden_states.shape[-1])[scored], targets[scored]
+    total = hidden_states.new_zeros((), dtype=torch.float32)
+    for start in range(0, hidden.shape[0], chunk):
+        part = slice(start, start + chunk)
+        total = total + checkpoint(_chunk_nll, hidden[part], weight, targets[part], use_reentrant=False)
+    if num_items_in_batch is None:
+        return total / scored.sum()
+    if torch.is_tensor(num_items_in_batch):
+        num_items_in_batch = num_items_in_batch.to(total.device)
+    return total / num_items_in_batch
+
+
 class SinkMoeForCausalLM(SinkMoePreTrainedModel, GenerationMixin):
     _tied_weights_keys = {"lm_head.weight": "model.embed_tokens.weight"}
 
@@ -354,8 +382,12 @@ class SinkMoeForCausalLM(SinkMoePreTrainedModel, GenerationMixin):
         labels: torch.LongTensor | None = None,
         use_cache: bool | None = None,
         logits_to_keep: int | torch.Tensor = 0,
+        skip_logits: bool | None = None,
         **kwargs,
     ) -> MoeCausalLMOutputWithPast:
+        """With `labels` in training (`skip_logits=None`, `config.loss_chunk_size > 0`) the loss is computed in
+        chunks of the sequence and `logits` is None (Liger's `skip_logits` convention): the [tokens, vocab] logits,
+        their log-softmax and their gradient never exist at once. `skip_logits=False` returns the logits as always."""
         out = self.model(
             input_ids=input_ids,
             attention_mask=attention_mask,
@@ -365,9 +397,20 @@ class SinkMoeForCausalLM(SinkMoePreTrainedModel, GenerationMixin):
             use_cache=use_cache,
             **kwargs,
         )
-        keep = slice(-logits_to_keep, None) if isinstance(logits_to_keep, int) else logits_to_keep
-        logits = self.lm_head(out.last_hidden_state[:, keep, :])
-        loss = self.loss_function(logits, labels, self.config.vocab_size, **kwargs) if labels is not None else None
+        every_position = isinstance(logits_to_keep, int) and logits_to_keep == 0
+        if skip_logits is None:
+            skip_logits = self.training and labels is not None and every_position and self.config.loss_chunk_size > 0
+        if skip_logits and (labels is None or not every_position):
+            raise ValueError("skip_logits=True needs labels and logits_to_keep=0: it returns the loss of every position")
+        logits = loss = None
+        if skip_logits:
+            loss = chunked_causal_lm_loss(out.last_hidden_state, self.lm_head.weight, labels,
+                                          self.config.loss_chunk_size or 1024, **kwargs)
+        else:
+            keep = slice(-logits_to_keep, None) if isinstance(logits_to_keep, int) else logits_to_keep
+            logits = self.lm_head(out.last_hidden_state[:, keep, :])
+            if labels is not None:
+                loss = self.loss_function(logits, labels, self.config.vocab_size, **kwargs)
         aux_loss = None
         if out.router_logits is not None:
             mask = attention_mask if isinstance(attention_mask, torch.Tensor) and attention_mask.dim() == 2 else None

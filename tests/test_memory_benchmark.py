@@ -50,6 +50,16 @@ def test_points_run_in_subprocesses_and_a_crash_is_reported(tmp_path):
     assert (tmp_path / "memory_benchmark.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def test_a_step_through_trls_fused_head_with_recomputed_experts_is_its_own_table():
+    point = mb.run_point(mb.Point("gpt-oss-small", "sink_flex", 64, 1, experts="grouped_mm_recompute",
+                                  lm_head="fused"), seed=0, steps=1)
+    assert point.status == "ok" and point.step_s > 0 and point.peak_gb is not None
+    plain = mb.Point("gpt-oss-small", "sink_flex", 64, 1, peak_gb=1.0, step_s=1.0)
+    table = mb.markdown([point, plain])
+    assert "**gpt-oss-small** on cpu, experts grouped_mm_recompute, TRL's fused LM head:" in table
+    assert "**gpt-oss-small** on cpu: peak" in table
+
+
 @pytest.mark.parametrize(
     "argv,message",
     [

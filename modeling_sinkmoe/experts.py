@@ -1,0 +1,28 @@
+"""`experts_implementation="grouped_mm_recompute"`: transformers' `grouped_mm` experts, their intermediates
+recomputed in backward instead of saved.
+
+A routed-expert layer saves, per token and top-k slot, the gathered hidden state, the gate/up projection, every step of
+the (clamped) SwiGLU and the down projection: at 8K tokens in gpt-oss-small that is ~176 MB a layer, more than its
+attention. This implementation saves only the layer's inputs and runs the experts' forward once more in backward
+(`torch.utils.checkpoint`, non-reentrant). It is registered in transformers' ExpertsInterface, so it serves any model
+whose experts class uses `@use_experts_implementation` (gpt-oss, Qwen3-MoE, Mixtral, SinkMoe); with no gradient
+it is plain `grouped_mm`. Expert parallelism is left to `grouped_mm` itself.
+"""
+
+import torch
+from torch.utils.checkpoint import checkpoint
+from transformers.integrations.moe import ALL_EXPERTS_FUNCTIONS, grouped_mm_experts_forward
+
+NAME = "grouped_mm_recompute"
+
+
+def grouped_mm_recompute_experts_forward(self, hidden_states: torch.Tensor, top_k_index: torch.Tensor,
+                                         top_k_weights: torch.Tensor) -> torch.Tensor:
+    if not torch.is_grad_enabled():
+        return grouped_mm_experts_forward(self, hidden_states, top_k_index, top_k_weights)
+    # No random op runs inside the experts, so the RNG state need not be replayed.
+    return checkpoint(grouped_mm_experts_forward, self, hidden_states, top_k_index, top_k_weights,
+                      use_reentrant=False, preserve_rng_state=False)
+
+
+ALL_EXPERTS_FUNCTIONS.register(NAME, grouped_mm_recompute_experts_forward)
