@@ -7,8 +7,8 @@ implementation with its ExpertsInterface, for any model.
 
 from transformers import AutoConfig, AutoModel, AutoModelForCausalLM
 
-from . import experts, sink_flex  # noqa: F401  (register experts_implementation="grouped_mm_recompute" and
-# attn_implementation="sink_flex"; the backend lives in sink_flex/)
+# Imported for what they register: experts_implementation="grouped_mm_recompute", attn_implementation="sink_flex".
+from . import experts, sink_flex  # noqa: F401
 from .configuration_sinkmoe import SinkMoeConfig
 from .modeling_sinkmoe import SinkMoeForCausalLM, SinkMoeModel, SinkMoePreTrainedModel
 
