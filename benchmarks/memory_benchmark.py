@@ -2,8 +2,8 @@
 
 Each point runs in a fresh subprocess (so peaks don't leak between points and an OOM kills only that point): build
 the preset model from its config (random init, no hub), make ``[batch, length]`` random token ids, run forward +
-backward with ``labels`` (``--lm-head fused``: through TRL's chunked LM head, as SFTTrainer and GRPOTrainer do), and
-report peak memory during the steps minus memory before them (CPU: RSS via VmHWM, the
+backward with ``labels`` (``--lm-head chunked``: SinkMoe's loss in chunks; ``--lm-head fused``: TRL's chunked LM
+head, as SFTTrainer and GRPOTrainer use), and report peak memory during the steps minus memory before them (CPU: RSS via VmHWM, the
 memory the OS had to give; CUDA: ``torch.cuda.max_memory_allocated``, bf16, after a compiling warm-up step), the
 median step time and tokens/s. OOM, timeouts and crashes are reported per point; the other points still run.
 Outputs in ``--out``: ``memory_benchmark.{json,csv,md,png}``; ``--numerics`` adds ``bench_numerics.py``'s
@@ -107,7 +107,7 @@ class Point:
     device: str = "cpu"
     checkpointing: bool = False  # activation checkpointing of the decoder layers
     experts: str | None = None  # experts implementation of MoE presets (None: transformers' choice)
-    lm_head: str = "model"  # step: model = the model's own `labels` loss; fused = TRL's chunked head (SFT's, GRPO's)
+    lm_head: str = "model"  # step: model (full logits) | chunked (SinkMoe's loss_chunk_size) | fused (TRL's head)
     status: str = "ok"  # ok | oom | timeout | unsupported: <why> | error: <message>
     peak_gb: float | None = None  # CPU: peak RSS during the step minus RSS before it; CUDA: max allocated minus before
     baseline_gb: float | None = None  # memory before the step (model, inputs, interpreter)
@@ -187,6 +187,10 @@ def run_point(point: Point, seed: int, steps: int) -> Point:
     if point.checkpointing:
         model.activation_checkpointing_enable()
     head = {}
+    if point.lm_head == "chunked":
+        if not hasattr(model.config, "loss_chunk_size"):
+            raise SystemExit(f"--lm-head chunked: {type(model).__name__} has no loss_chunk_size (SinkMoe has)")
+        model.config.loss_chunk_size = 1024
     if point.lm_head == "fused":
         from trl.trainer import add_fused_lm_head
 
@@ -384,7 +388,8 @@ def markdown_steps(points: list[Point]) -> str:
         by = {(p.length * p.batch, p.backend): p for p in group}
         saving = "eager" in backends and "sink_flex" in backends
         setting = "".join([", activation checkpointing" if checkpointing else "",
-                           f", experts {experts}" if experts else "", ", TRL's fused LM head" if lm_head == "fused" else ""])
+                           f", experts {experts}" if experts else "",
+                           {"fused": ", TRL's fused LM head", "chunked": ", loss in chunks"}.get(lm_head, "")])
         lines += [f"\n**{preset}** on {device}{setting}: peak memory GB / step s", ""]
         lines.append("| tokens | " + " | ".join(backends) + (" | sink_flex saving vs eager |" if saving else " |"))
         lines.append("|---" * (len(backends) + 1 + saving) + "|")
@@ -523,10 +528,9 @@ def main(argv: list[str] | None = None) -> list[Point]:
     parser.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     parser.add_argument("--experts", default=None,
                         help="experts implementation: eager, batched_mm, grouped_mm, grouped_mm_recompute")
-    parser.add_argument("--lm-head", choices=["model", "fused"], default="model",
-                        help="step: the model's own labels loss (transformers' models hold [tokens, vocab] logits; "
-                        "SinkMoe chunks it in training), or TRL's chunked fused head, which SFTTrainer and "
-                        "GRPOTrainer use")
+    parser.add_argument("--lm-head", choices=["model", "chunked", "fused"], default="model",
+                        help="step: the model's own labels loss on [tokens, vocab] logits; SinkMoe's loss in chunks of "
+                        "1024 tokens (loss_chunk_size); or TRL's chunked fused head, which SFTTrainer and GRPOTrainer use")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--steps", type=int, default=1, help="training steps per point; the median is reported")
     parser.add_argument("--gradient-checkpointing", action=argparse.BooleanOptionalAction, default=None,

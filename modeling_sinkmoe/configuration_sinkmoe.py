@@ -33,8 +33,9 @@ class SinkMoeConfig(PreTrainedConfig):
     router_aux_loss_coef (`float`): weight of the load-balancing loss added to the LM loss when
         `output_router_logits=True`.
     swiglu_alpha, swiglu_limit (`float`): sigmoid gain and clamp of the experts' clamped SwiGLU (gpt-oss's).
-    loss_chunk_size (`int`): scored tokens per chunk of the `labels` loss in training, which then returns no logits
-        (at most [chunk, vocab] logits exist at once); 0 computes and returns the full logits.
+    loss_chunk_size (`int`): 0 (default) computes the `labels` loss on the full logits, as transformers does; N > 0
+        computes it N scored tokens at a time in training, so at most [N, vocab] logits exist, and returns no logits
+        then (Liger's `skip_logits` convention).
     """
 
     model_type = "sinkmoe"
@@ -72,7 +73,7 @@ class SinkMoeConfig(PreTrainedConfig):
     swiglu_alpha: float = 1.702
     swiglu_limit: float = 7.0
     router_aux_loss_coef: float = 0.001
-    loss_chunk_size: int = 1024
+    loss_chunk_size: int = 0
     output_router_logits: bool = False
     use_cache: bool = True
     tie_word_embeddings: bool = False

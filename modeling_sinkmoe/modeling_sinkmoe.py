@@ -253,6 +253,14 @@ class SinkMoePreTrainedModel(PreTrainedModel):
             init.copy_(module.inv_freq, module.frequencies(self.config))
 
 
+def left_padding(attention_mask) -> torch.Tensor | None:
+    """Each row's count of leading pad slots in a 2D mask, or None when no row starts with one. The visible prefix is
+    each row's first real tokens, so a left-padded row must not spend it on pad slots."""
+    if not isinstance(attention_mask, torch.Tensor) or attention_mask.dim() != 2 or bool(attention_mask[:, 0].all()):
+        return None
+    return (attention_mask.cumsum(-1) == 0).sum(-1)
+
+
 class SinkMoeModel(SinkMoePreTrainedModel):
     def __init__(self, config: SinkMoeConfig):
         super().__init__(config)
@@ -276,7 +284,7 @@ class SinkMoeModel(SinkMoePreTrainedModel):
         kw = {"config": self.config, "inputs_embeds": inputs_embeds, "attention_mask": attention_mask, "cache": cache,
               "position_ids": position_ids}
         p = self.config.visible_prefix_length
-        overlay = VisiblePrefix(p) if p else None  # sink_flex recognizes it: no per-tile mask work
+        overlay = VisiblePrefix(p, left_padding(attention_mask)) if p else None
         return {
             "full_attention": create_causal_mask(**kw),
             "sliding_attention": create_sliding_window_causal_mask(**kw, or_mask_function=overlay),
@@ -385,9 +393,10 @@ class SinkMoeForCausalLM(SinkMoePreTrainedModel, GenerationMixin):
         skip_logits: bool | None = None,
         **kwargs,
     ) -> MoeCausalLMOutputWithPast:
-        """With `labels` in training (`skip_logits=None`, `config.loss_chunk_size > 0`) the loss is computed in
+        """With `config.loss_chunk_size > 0` and `labels` in training (`skip_logits=None`), the loss is computed in
         chunks of the sequence and `logits` is None (Liger's `skip_logits` convention): the [tokens, vocab] logits,
-        their log-softmax and their gradient never exist at once. `skip_logits=False` returns the logits as always."""
+        their log-softmax and their gradient never exist at once. `skip_logits=True` asks for it (in chunks of
+        `loss_chunk_size`, or 1024 when that is 0), `skip_logits=False` returns the logits as always."""
         out = self.model(
             input_ids=input_ids,
             attention_mask=attention_mask,

@@ -47,6 +47,24 @@ def test_greedy_tokens_equal_generation_from_scratch(arch, attn, tiny_checkpoint
         prompts = [p + r + o for p, r, o in zip(prompts, got, observations, strict=True)]
 
 
+@pytest.mark.parametrize("attn", ["sink_flex", "eager"])
+def test_a_visible_prefix_survives_the_stacked_left_padded_decode(attn, tiny_checkpoint, tmp_path):
+    """A SinkMoe with a visible prefix, prompts of unequal lengths: the batched decode left-pads the shorter rows'
+    caches, and each row still sees its own first tokens (not pad slots) as the prefix, so greedy tokens equal each
+    prompt generated alone, turn after turn."""
+    model = AutoModelForCausalLM.from_pretrained(tiny_checkpoint(), visible_prefix_length=16, sliding_window=8)
+    model.save_pretrained(tmp_path)
+    model = sharp_model(tmp_path, attn)
+    config = GenerationConfig(do_sample=False, max_new_tokens=8, eos_token_id=[EOS], pad_token_id=0)
+    generate = CachedGenerate(lambda: contextlib.nullcontext(model), config, [EOS])
+    torch.manual_seed(5)
+    prompts = [torch.randint(5, 900, (n,)).tolist() for n in (60, 100, 75)]
+    for turn in range(2):
+        got, _ = generate(prompts)
+        assert got == [reference(model, config, p) for p in prompts], (attn, turn)
+        prompts = [p + r + torch.randint(5, 900, (9 + 4 * i,)).tolist() for i, (p, r) in enumerate(zip(prompts, got, strict=True))]
+
+
 def test_history_is_read_once_and_the_shared_prompt_once(tiny_checkpoint):
     model = sharp_model(tiny_checkpoint(), "sink_flex")
     config = GenerationConfig(do_sample=False, max_new_tokens=6, min_new_tokens=6, eos_token_id=[EOS],

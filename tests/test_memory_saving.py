@@ -59,8 +59,9 @@ def test_training_loss_skips_logits_and_matches_the_full_logits_path():
     for g, w in zip(got, grads_of(full.loss, *params), strict=True):
         torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-7)
     assert model.eval()(x, labels=labels).logits is not None  # evaluation keeps transformers' outputs
-    model.config.loss_chunk_size = 0
+    model.config.loss_chunk_size = 0  # the default: transformers' outputs
     assert model(x, labels=labels).logits is not None
+    assert SinkMoeConfig(**SMALL).loss_chunk_size == 0
 
 
 def test_the_chunked_loss_saves_no_logits_for_backward():
@@ -81,7 +82,7 @@ def test_the_chunked_loss_saves_no_logits_for_backward():
 
 
 def test_skip_logits_without_labels_or_with_logits_to_keep_is_refused():
-    model = SinkMoeForCausalLM(SinkMoeConfig(**SMALL)).train()
+    model = SinkMoeForCausalLM(SinkMoeConfig(**SMALL, loss_chunk_size=4)).train()
     x = torch.randint(0, SMALL["vocab_size"], (1, 5))
     with pytest.raises(ValueError, match="skip_logits"):
         model(x, skip_logits=True)

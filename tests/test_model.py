@@ -105,18 +105,24 @@ def test_prefix_rejects_a_sliding_cache():
         model(torch.ones(1, 3, dtype=torch.long), cache=DynamicCache(config=model.config))
 
 
+@pytest.mark.parametrize("attn", ["eager", "sink_flex"])
 @pytest.mark.parametrize("prefix", [0, 5])
-def test_left_padding_matches_unpadded(prefix):
-    """Padding keys are never seen. The prefix is counted in key indices (DESIGN.md), so 3 pad slots use up 3 of it."""
-    pad = 3
-    x = torch.randint(1, SMALL["vocab_size"], (1, 8))
-    want = small_model(visible_prefix_length=max(prefix - pad, 0))(x, use_cache=False).logits
-    padded = torch.cat([torch.zeros(1, pad, dtype=torch.long), x], dim=1)
-    mask = torch.cat([torch.zeros(1, pad, dtype=torch.long), torch.ones_like(x)], dim=1)
-    positions = (mask.cumsum(-1) - 1).clamp(min=0)
+def test_left_padding_matches_unpadded(prefix, attn):
+    """Padding keys are never seen, and the visible prefix is each row's first real tokens: in a batch whose rows
+    are left-padded by different amounts every row gets what it gets alone (the window of 4 is shorter than the
+    rows, so a prefix counted in key indices would differ)."""
+    torch.manual_seed(1)
+    rows = [torch.randint(1, SMALL["vocab_size"], (n,)) for n in (12, 9, 5)]
     model = small_model(visible_prefix_length=prefix)
-    got = model(padded, attention_mask=mask, position_ids=positions, use_cache=False).logits[:, pad:]
-    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    model.set_attn_implementation(attn)
+    width = max(len(r) for r in rows)
+    padded = torch.stack([torch.cat([torch.zeros(width - len(r), dtype=torch.long), r]) for r in rows])
+    mask = torch.stack([torch.cat([torch.zeros(width - len(r), dtype=torch.long), torch.ones_like(r)]) for r in rows])
+    positions = (mask.cumsum(-1) - 1).clamp(min=0)
+    got = model(padded, attention_mask=mask, position_ids=positions, use_cache=False).logits
+    for i, r in enumerate(rows):
+        want = model(r[None], use_cache=False).logits[0]
+        torch.testing.assert_close(got[i, width - len(r):], want, rtol=1e-5, atol=1e-5, msg=f"row {i}")
 
 
 @pytest.mark.parametrize("impl", ["batched_mm", "grouped_mm"])

@@ -10,8 +10,8 @@ Checked within 1e-5 (fp32): old, reference and current per-token logprobs, entro
 gradient, and the MoE load-balancing loss; with the default budget (long episodes alone, short ones together),
 a budget that puts three episodes in one row, activation checkpointing and temperature 0.7.
 
-A visible prefix under left padding: the padded batch's pad slots use up the prefix (it counts key indices), so
-there the reference is each episode alone (TRL's forward on a batch of one), which is what the rollout saw.
+A visible prefix under left padding: it is each row's first real tokens, so the padded batch, the packed rows and
+each episode alone (TRL's forward on a batch of one, what the rollout saw) agree.
 """
 
 import copy
@@ -156,6 +156,7 @@ CASES = {
         4, "sink_flex", PROMPTS_EQUAL, 120,
         {"activation_checkpointing": True, "temperature": 0.7, "router_aux_loss_coef": 0.01}),
     "sink_flex-left-padded": (0, "sink_flex", PROMPTS_UNEQUAL, 64, {}),
+    "sink_flex-prefix-left-padded": (4, "sink_flex", PROMPTS_UNEQUAL, 64, {}),
     "eager-prefix": (4, "eager", PROMPTS_EQUAL, 120, {}),
 }
 
@@ -250,8 +251,8 @@ def test_episodes_longer_than_the_budget_get_rows_of_their_own(checkpoints, tmp_
 
 
 def test_left_padded_prefix_equals_each_episode_alone(checkpoints, tmp_path, monkeypatch):
-    """With a visible prefix and unequal prompts, packed rows give each episode what it gets alone (no padding),
-    as the rollout scored it; the padded batch does not (its pad slots take the prefix's key indices)."""
+    """With a visible prefix and unequal prompts, packed rows and TRL's left-padded batch both give each episode
+    what it gets alone (no padding), as the rollout scored it: pad slots do not use up the prefix."""
     _small_tiles(monkeypatch)
     trainer = _trainer(checkpoints[4], tmp_path)
     episodes = _episodes(PROMPTS_UNEQUAL)
@@ -268,8 +269,7 @@ def test_left_padded_prefix_equals_each_episode_alone(checkpoints, tmp_path, mon
         assert _max_diff(logps[i, :n], alone[0]) < TOL
         assert (logps[i, n:] == 0).all()
     padded = _update(trainer, episodes, None)["logps"]
-    deviation = _max_diff(padded, logps)
-    print(f"padded batch vs episodes alone, visible prefix 4 under left padding: max |dlogp| {deviation:.3f}")
+    assert _max_diff(padded, logps) < TOL
 
 
 def _crossing_tree_mask(position, reach, window, prefix, block=128):

@@ -73,17 +73,22 @@ def prefix_mask(prefix: int) -> MaskMod:
 
 @dataclass(frozen=True)
 class VisiblePrefix:
-    """``or_mask_function`` for transformers' sliding mask builder that adds the causal prefix of ``prefix`` keys.
+    """``or_mask_function`` for transformers' sliding mask builder that adds the causal prefix of ``prefix`` keys:
+    each row's first ``prefix`` real tokens.
 
     A model with ``config.visible_prefix_length`` passes ``VisiblePrefix(config.visible_prefix_length)``; eager
     evaluates it like any overlay, and ``sink_flex`` knows from its type that the mask is exactly causal AND
-    (window OR prefix), so fully visible tiles need no mask evaluation.
+    (window OR prefix), so fully visible tiles need no mask evaluation. A left-padded batch passes ``start``, each
+    row's first real key index, so that a row sees the prefix it has alone (a batched decode stacks caches of unequal
+    lengths that way); ``sink_flex`` then evaluates the overlay exactly, as any other.
     """
 
     prefix: int
+    start: torch.Tensor | None = None  # [B] index of each row's first real key; None: every row starts at 0
 
     def __call__(self, b, h, q_idx, kv_idx):
-        return (kv_idx < self.prefix) & (kv_idx <= q_idx)
+        position = kv_idx if self.start is None else kv_idx - self.start[b]
+        return (position < self.prefix) & (kv_idx <= q_idx)
 
 
 def padding_mask(padding: torch.Tensor) -> MaskMod:
@@ -202,7 +207,8 @@ def is_standard_mask_function(fn: Callable, sliding: bool, prefix: int) -> bool:
     code = getattr(fn, "__code__", None)
     if prefix and sliding:
         parts = _composed_of(fn) if code is _HF_OR else None
-        return bool(parts) and len(parts) == 2 and parts[1] == VisiblePrefix(prefix) and \
+        overlay = parts[1] if parts and len(parts) == 2 else None
+        return isinstance(overlay, VisiblePrefix) and overlay.prefix == prefix and overlay.start is None and \
             is_standard_mask_function(parts[0], sliding, 0)
     if not sliding:
         return fn is masking_utils.causal_mask_function
