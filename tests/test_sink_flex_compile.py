@@ -161,7 +161,9 @@ def test_emulated_compiled_path_matches_eager_with_gradients(emulated):
     for name, p in eager.named_parameters():
         if p.grad is not None:
             torch.testing.assert_close(grads[name].grad, p.grad, atol=1e-5, rtol=0, msg=lambda m, n=name: f"{n}: {m}")
-    assert flex_cuda.compiled_graph_count() == 1
+    # the full layers' analytic mask, and the sliding layers' prefix overlay evaluated exactly: a left-padded row's
+    # prefix starts at its first real token (VisiblePrefix with `start`)
+    assert flex_cuda.compiled_graph_count() == 2
 
 
 def _call(q, k, v, mask, sinks):
