@@ -125,6 +125,21 @@ def test_left_padding_matches_unpadded(prefix, attn):
         torch.testing.assert_close(got[i, width - len(r):], want, rtol=1e-5, atol=1e-5, msg=f"row {i}")
 
 
+def test_left_padded_prefix_keeps_the_sliding_layers_window_bound():
+    """sink_flex evaluates a left-padded batch's prefix exactly, yet still visits only the window and the first
+    (latest start + prefix) keys of a sliding layer, not every causal tile."""
+    model = small_model(visible_prefix_length=5)
+    model.set_attn_implementation("sink_flex")
+    mask = torch.ones(3, 30, dtype=torch.long)
+    mask[1, :4], mask[2, :9] = 0, 0
+    x = torch.randint(1, SMALL["vocab_size"], (3, 30))
+    embeds = model.model.embed_tokens(x)
+    sliding = model.model.layer_masks(embeds, mask, None, torch.arange(30)[None])["sliding_attention"]
+    assert (sliding.window, sliding.prefix, sliding.extra is not None) == (SMALL["sliding_window"], 5 + 9, True)
+    unpadded = model.model.layer_masks(embeds, None, None, torch.arange(30)[None])["sliding_attention"]
+    assert (unpadded.window, unpadded.prefix, unpadded.extra) == (SMALL["sliding_window"], 5, None)
+
+
 @pytest.mark.parametrize("impl", ["batched_mm", "grouped_mm"])
 def test_experts_implementations_agree_with_eager(impl):
     model = small_model()

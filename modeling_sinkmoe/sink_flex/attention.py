@@ -29,7 +29,14 @@ from transformers.masking_utils import bidirectional_mask_function, causal_mask_
 
 from . import flex_cuda
 from .blockwise import blockwise_attention
-from .masks import SinkFlexMask, is_standard_mask_function, offset_mask, real_spans, visible_prefix_length
+from .masks import (
+    SinkFlexMask,
+    is_standard_mask_function,
+    left_padded_prefix_start,
+    offset_mask,
+    real_spans,
+    visible_prefix_length,
+)
 from .sdpa import fused_sinks_supported, sdpa_causal
 
 __all__ = ["KERNELS", "KERNEL_ENV", "common_dtype", "compiles_flex", "select_kernel", "sink_flex_attention_forward", "sink_flex_mask", "sink_rescale",
@@ -220,7 +227,10 @@ def sink_flex_mask(
     extra = None
     if not is_standard_mask_function(mask_function, sliding=window is not None, prefix=prefix):
         # the exact function goes along; window/prefix only bound which tiles are visited
-        if prefix:
+        if (start := left_padded_prefix_start(mask_function, window is not None, prefix)) is not None:
+            # each row's prefix begins at its first real key: window OR the first (latest start + p) keys bound them
+            prefix += start
+        elif prefix:
             # an unrecognized overlay may place the prefix elsewhere (packed sequences restart positions per document,
             # so each document has its own prefix): only causality still bounds the tiles
             window, prefix = None, 0

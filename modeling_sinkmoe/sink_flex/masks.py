@@ -30,6 +30,7 @@ __all__ = [
     "causal_mask",
     "data_mask",
     "is_standard_mask_function",
+    "left_padded_prefix_start",
     "offset_mask",
     "or_masks",
     "padding_mask",
@@ -80,7 +81,8 @@ class VisiblePrefix:
     evaluates it like any overlay, and ``sink_flex`` knows from its type that the mask is exactly causal AND
     (window OR prefix), so fully visible tiles need no mask evaluation. A left-padded batch passes ``start``, each
     row's first real key index, so that a row sees the prefix it has alone (a batched decode stacks caches of unequal
-    lengths that way); ``sink_flex`` then evaluates the overlay exactly, as any other.
+    lengths that way); ``sink_flex`` then evaluates the overlay exactly, on the tiles that the window and the first
+    (latest start + prefix) keys cover (:func:`left_padded_prefix_start`).
     """
 
     prefix: int
@@ -215,6 +217,17 @@ def is_standard_mask_function(fn: Callable, sliding: bool, prefix: int) -> bool:
     parts = _composed_of(fn) if code is _HF_AND else None
     return parts is not None and len(parts) == 2 and getattr(parts[0], "__code__", None) is _HF_SLIDING and \
         parts[1] is masking_utils.causal_mask_function
+
+
+def left_padded_prefix_start(fn: Callable, sliding: bool, prefix: int) -> int | None:
+    """The latest first-real-key index of a standard sliding mask function OR-ed with ``VisiblePrefix(prefix, start)``
+    (a left-padded batch), or None for any other function. Every row's prefix then lies in the first
+    ``prefix + start`` keys, which bounds the tiles to visit; the function itself is evaluated exactly."""
+    parts = _composed_of(fn) if sliding and prefix and getattr(fn, "__code__", None) is _HF_OR else None
+    overlay = parts[1] if parts and len(parts) == 2 else None
+    if not (isinstance(overlay, VisiblePrefix) and overlay.prefix == prefix and overlay.start is not None):
+        return None
+    return int(overlay.start.max()) if is_standard_mask_function(parts[0], sliding, 0) else None
 
 
 @dataclass(eq=False)
