@@ -348,7 +348,7 @@ def chunked_causal_lm_loss(hidden_states: torch.Tensor, weight: torch.Tensor, la
     targets = shift_labels.reshape(-1).to(hidden_states.device)
     scored = targets != ignore_index
     hidden, targets = hidden_states.reshape(-1, hidden_states.shape[-1])[scored], targets[scored]
-    total = hidden_states.new_zeros((), dtype=torch.float32)
+    total = hidden_states.flatten()[:1].float().sum() * 0  # connected to the graph even when nothing is scored
     for start in range(0, hidden.shape[0], chunk):
         part = slice(start, start + chunk)
         total = total + checkpoint(_chunk_nll, hidden[part], weight, targets[part], use_reentrant=False)

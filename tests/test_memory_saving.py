@@ -35,6 +35,13 @@ def test_chunked_loss_equals_transformers_loss_on_full_logits(chunk, num_items):
         torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-7)
 
 
+def test_a_batch_with_nothing_scored_still_backpropagates():
+    hidden = torch.randn(1, 4, 3, requires_grad=True)
+    loss = chunked_causal_lm_loss(hidden, torch.randn(5, 3), torch.full((1, 4), -100), 2, num_items_in_batch=1)
+    loss.backward()
+    assert loss.item() == 0 and torch.equal(hidden.grad, torch.zeros_like(hidden))
+
+
 def test_chunked_loss_takes_pre_shifted_labels():
     torch.manual_seed(1)
     hidden, weight = torch.randn(1, 6, 4), torch.randn(5, 4)
