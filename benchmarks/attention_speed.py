@@ -58,9 +58,10 @@ def _row(length: int, times: dict[str, float], unit: float = 1.0, **extra) -> di
 
 
 def decode_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: int, batch: int, steps: int = 50,
-                 seed: int = 0) -> dict:
+                 seed: int = 0, shared_mask: bool = False) -> dict:
     """One decode step (one query over `length` cached keys, no grad), `steps` times per timing: sink_flex with and
-    without sinks against SDPA without (a single query sees every key: `is_causal=False`)."""
+    without sinks against SDPA without (a single query sees every key: `is_causal=False`). The mask is built on every
+    call, as a model's first layer builds it; `shared_mask` builds it once, as the model's later layers share it."""
     from modeling_sinkmoe import sink_flex
 
     g = torch.Generator().manual_seed(seed)
@@ -75,8 +76,11 @@ def decode_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats:
                     fn()
         return run
 
+    module = torch.nn.Module()
+    mask = sink_flex.to_mask(None, module, q, k, None) if shared_mask else None
+
     def ours(s_aux):
-        sink_flex.sink_flex_attention_forward(torch.nn.Module(), q, k, v, None, scaling=scale, s_aux=s_aux)
+        sink_flex.sink_flex_attention_forward(module, q, k, v, mask, scaling=scale, s_aux=s_aux)
 
     def sdpa():
         F.scaled_dot_product_attention(q, k, v, is_causal=False, scale=scale, enable_gqa=gqa)
@@ -84,7 +88,7 @@ def decode_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats:
     times = {"sdpa": _time(repeat(sdpa), repeats) / steps,
              "sink_flex_no_sinks": _time(repeat(lambda: ours(None)), repeats) / steps,
              "sink_flex_sinks": _time(repeat(lambda: ours(sinks)), repeats) / steps}
-    return _row(length, times, unit=1e3, batch=batch)
+    return _row(length, times, unit=1e3, batch=batch, shared_mask=shared_mask)
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -96,15 +100,17 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--decode", action="store_true", help="time decode steps (one query, no grad) instead")
     parser.add_argument("--batch", type=int, default=1, help="with --decode: sequences decoded together")
+    parser.add_argument("--shared-mask", action="store_true",
+                        help="with --decode: build the mask once, as a model's layers after the first share it")
     args = parser.parse_args(argv)
     if args.heads % args.kv_heads or min(args.lengths) < 1 or args.repeats < 1 or args.batch < 1:
         parser.error("heads must be a multiple of kv-heads; lengths, repeats and batch must be >= 1")
     shape = f"heads {args.heads} / kv {args.kv_heads}, head_dim {args.head_dim}"
     if args.decode:
-        rows = [decode_point(n, args.heads, args.kv_heads, args.head_dim, args.repeats, args.batch)
-                for n in args.lengths]
+        rows = [decode_point(n, args.heads, args.kv_heads, args.head_dim, args.repeats, args.batch,
+                             shared_mask=args.shared_mask) for n in args.lengths]
         print(f"{shape}, batch {args.batch}, fp32, {torch.get_num_threads()} threads; one decode step, ms "
-              f"(best of {args.repeats})")
+              f"(best of {args.repeats}; mask {'built once' if args.shared_mask else 'built every call'})")
     else:
         rows = [point(n, args.heads, args.kv_heads, args.head_dim, args.repeats) for n in args.lengths]
         print(f"{shape}, fp32, {torch.get_num_threads()} threads; fwd+bwd seconds (best of {args.repeats})")

@@ -54,3 +54,18 @@ def test_decode_steps_time_one_query_over_the_cached_keys(capsys, monkeypatch):
     assert set(calls) == {((3, 4, 1, 8), (3, 2, 40, 8), False, False), ((3, 4, 1, 8), (3, 2, 40, 8), True, False)}
     assert len(calls) == 2 * 50 and row["batch"] == 3 and row["sdpa"] > 0
     assert f"| 40 | {row['sdpa']:.3f} |" in capsys.readouterr().out
+
+
+def test_a_shared_decode_mask_is_built_once_and_reused(monkeypatch):
+    from modeling_sinkmoe import sink_flex
+
+    masks, real = [], sink_flex.sink_flex_attention_forward
+
+    def spy(module, q, k, v, mask, s_aux=None, **kwargs):
+        masks.append(mask)
+        return real(module, q, k, v, mask, s_aux=s_aux, **kwargs)
+
+    monkeypatch.setattr(sink_flex, "sink_flex_attention_forward", spy)
+    (row,) = attention_speed.main(["--decode", "--shared-mask", "--lengths", "40", "--heads", "4", "--kv-heads", "2",
+                                   "--head-dim", "8", "--repeats", "1"])
+    assert len({id(m) for m in masks}) == 1 and isinstance(masks[0], sink_flex.SinkFlexMask) and row["shared_mask"]
