@@ -204,7 +204,7 @@ def test_retail_env_with_scripted_user(tiny_checkpoint, tmp_path):
     env under a scripted policy in the default run."""
     model, tok = load(tiny_checkpoint)
     tasks = envs.load_tasks("retail", "train").select(range(1))
-    args = config(tmp_path, env_id="SinkFlex/Tau2Retail-v0", env_kwargs={"user": "scripted", "max_turns": 4},
+    args = config(tmp_path, env_id="SinkFlex/Tau2Retail-v0", env_kwargs={"user": "scripted"},
                   per_device_train_batch_size=2, max_steps=1, max_turns=2, max_new_tokens_per_turn=8,
                   max_episode_tokens=9000, log_episodes_steps=1)
     trainer = MultiTurnGRPOTrainer(model, args, train_dataset=tasks, processing_class=tok)
