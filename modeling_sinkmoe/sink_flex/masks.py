@@ -201,20 +201,27 @@ def _composed_of(fn) -> list | None:
     return list(cells.get("mask_functions", ())) or None
 
 
+def _prefix_overlay(fn: Callable, prefix: int) -> VisiblePrefix | None:
+    """The ``VisiblePrefix(prefix, ...)`` that ``fn`` ORs onto transformers' sliding-causal function, or None when
+    ``fn`` is anything else."""
+    parts = _composed_of(fn) if getattr(fn, "__code__", None) is _HF_OR else None
+    overlay = parts[1] if parts and len(parts) == 2 else None
+    if isinstance(overlay, VisiblePrefix) and overlay.prefix == prefix and is_standard_mask_function(parts[0], True, 0):
+        return overlay
+    return None
+
+
 def is_standard_mask_function(fn: Callable, sliding: bool, prefix: int) -> bool:
     """True when ``fn`` is exactly transformers' causal mask function (``sliding`` False) or its sliding-causal one,
     OR-ed with ``VisiblePrefix(prefix)`` when ``prefix`` > 0: then the mask is fully described by (window, prefix,
-    offsets, padding). Anything else (packed sequences, custom overlays, a lookalike lambda) is False and is
-    evaluated exactly on every visited tile."""
-    code = getattr(fn, "__code__", None)
+    offsets, padding). Anything else (packed sequences, custom overlays, a lookalike lambda, a left-padded batch's
+    per-row prefix) is False and is evaluated exactly on every visited tile."""
     if prefix and sliding:
-        parts = _composed_of(fn) if code is _HF_OR else None
-        overlay = parts[1] if parts and len(parts) == 2 else None
-        return isinstance(overlay, VisiblePrefix) and overlay.prefix == prefix and overlay.start is None and \
-            is_standard_mask_function(parts[0], sliding, 0)
+        overlay = _prefix_overlay(fn, prefix)
+        return overlay is not None and overlay.start is None
     if not sliding:
         return fn is masking_utils.causal_mask_function
-    parts = _composed_of(fn) if code is _HF_AND else None
+    parts = _composed_of(fn) if getattr(fn, "__code__", None) is _HF_AND else None
     return parts is not None and len(parts) == 2 and getattr(parts[0], "__code__", None) is _HF_SLIDING and \
         parts[1] is masking_utils.causal_mask_function
 
@@ -223,11 +230,8 @@ def left_padded_prefix_start(fn: Callable, sliding: bool, prefix: int) -> int | 
     """The latest first-real-key index of a standard sliding mask function OR-ed with ``VisiblePrefix(prefix, start)``
     (a left-padded batch), or None for any other function. Every row's prefix then lies in the first
     ``prefix + start`` keys, which bounds the tiles to visit; the function itself is evaluated exactly."""
-    parts = _composed_of(fn) if sliding and prefix and getattr(fn, "__code__", None) is _HF_OR else None
-    overlay = parts[1] if parts and len(parts) == 2 else None
-    if not (isinstance(overlay, VisiblePrefix) and overlay.prefix == prefix and overlay.start is not None):
-        return None
-    return int(overlay.start.max()) if is_standard_mask_function(parts[0], sliding, 0) else None
+    overlay = _prefix_overlay(fn, prefix) if sliding and prefix else None
+    return None if overlay is None or overlay.start is None else int(overlay.start.max())
 
 
 @dataclass(eq=False)
