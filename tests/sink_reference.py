@@ -35,3 +35,16 @@ def reference_attention(q, k, v, visible, sinks=None, scale=None):
     probs = (scores - peak.masked_fill(peak == float("-inf"), 0)).exp()
     probs = probs / probs.sum(-1, keepdim=True).clamp_min(1e-300)
     return probs[..., :-1] @ v
+
+
+def reference_tree_visible(length, position, paths, window=None, prefix=0):
+    """[L, L] bool for sequences laid out in one row (a prefix tree): q sees kv iff some sequence has both on its
+    path (``paths``: sequence -> row index of each of its tokens), kv no later, within the window by position (or
+    kv in the prefix). Built from the sequences themselves, not from a mask's ``reach``."""
+    visible = torch.zeros(length, length, dtype=torch.bool)
+    for path in paths.values():
+        for i, q in enumerate(path.tolist()):
+            for kv in path[: i + 1].tolist():
+                near = window is None or position[q] - position[kv] < window or position[kv] < prefix
+                visible[q, kv] |= bool(near)
+    return visible

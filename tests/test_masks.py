@@ -5,7 +5,7 @@ import itertools
 
 import pytest
 import torch
-from sink_reference import reference_attention, reference_visible
+from sink_reference import reference_attention, reference_tree_visible, reference_visible
 from torch.nn.attention.flex_attention import _ordered_to_dense
 from transformers import GptOssConfig, masking_utils
 from transformers.masking_utils import create_causal_mask, create_sliding_window_causal_mask
@@ -269,25 +269,13 @@ def _tree_row():
     return position, reach, paths
 
 
-def _tree_reference(length, position, paths, window, prefix):
-    """Dense [L, L]: q sees kv iff some sequence has both on its path, kv no later, within the window by position
-    (or kv in the prefix) -- from the sequences' paths, not from `reach`."""
-    visible = torch.zeros(length, length, dtype=torch.bool)
-    for path in paths.values():
-        for i, q in enumerate(path.tolist()):
-            for kv in path[: i + 1].tolist():
-                near = window is None or position[q] - position[kv] < window or position[kv] < prefix
-                visible[q, kv] |= bool(near)
-    return visible
-
-
 @pytest.mark.parametrize("window,prefix,block", [(None, 0, 4), (5, 0, 4), (5, 3, 4), (6, 2, 8), (None, 0, 128)])
 def test_prefix_tree_mask_and_blocks_follow_each_sequence(window, prefix, block):
     from modeling_sinkmoe.sink_flex import prefix_tree_block_mask
 
     position, reach, paths = _tree_row()
     length = position.shape[0]
-    want = _tree_reference(length, position, paths, window, prefix)
+    want = reference_tree_visible(length, position, paths, window, prefix)
     mask = prefix_tree_block_mask(position, reach, window, prefix, block)
     assert torch.equal(_evaluate(mask.mask_mod, length, length)[0], want)
     assert mask.shape == (1, 1, length, length)

@@ -3,7 +3,7 @@ bf16 accuracy against eager-bf16, fully masked rows, dense/BlockMask inputs and 
 
 import pytest
 import torch
-from sink_reference import reference_attention, reference_visible
+from sink_reference import reference_attention, reference_tree_visible, reference_visible
 from transformers.models.gpt_oss.modeling_gpt_oss import eager_attention_forward as gpt_oss_eager
 
 from modeling_sinkmoe.sink_flex import SinkFlexMask, blockwise, flex_cuda, sink_flex_attention_forward, sink_rescale
@@ -262,11 +262,11 @@ def test_sinks_on_the_cpu_flash_kernel_match_the_reference_with_every_gradient(c
     mask, visible = _mask_for(b, s, s, None, 0, _padding(b, s, left))
     flash = []
     monkeypatch.setattr(attention, "blockwise_attention", None)  # must not run
-    real = sdpa.FlashSinksCPU.apply
-    monkeypatch.setattr(sdpa.FlashSinksCPU, "apply", lambda *a: flash.append(a[0].shape) or real(*a))
+    real = sdpa.FlashPartsCPU.apply
+    monkeypatch.setattr(sdpa.FlashPartsCPU, "apply", lambda *a: flash.append(len(a[5])) or real(*a))
     scale = 0.7 * D**-0.5  # not the default: a kernel that ignored it would show
     out, _ = sink_flex_attention_forward(_Module(h, hkv), q, k, v, mask, scaling=scale, s_aux=sinks)
-    assert len(flash) == (1 if not left else b)  # one call, or one per row over its real tokens
+    assert flash == [1 if not left else b]  # one part, or one per row over its real tokens
     rows = _valid_rows(visible).transpose(1, 2)
     ref = reference_attention(q, k, v, visible, sinks, scale=scale).transpose(1, 2)
     if left:  # queries on padding are not attended from; their output is not used
@@ -306,7 +306,7 @@ def test_which_kernel_each_mask_kind_takes_on_cpu(kind, monkeypatch):
         return lambda *a, **kw: ran.append(name) or fn(*a, **kw)
 
     monkeypatch.setattr(attention, "blockwise_attention", spy("blockwise", attention.blockwise_attention))
-    monkeypatch.setattr(sdpa.FlashSinksCPU, "apply", spy("flash+sinks", sdpa.FlashSinksCPU.apply))
+    monkeypatch.setattr(sdpa.FlashPartsCPU, "apply", spy("flash+sinks", sdpa.FlashPartsCPU.apply))
     monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention",
                         spy("sdpa", torch.nn.functional.scaled_dot_product_attention))
     q, k, v, sinks = _inputs(2, 4, 2, queries, 300, dtype=dtype)
@@ -318,4 +318,90 @@ def test_which_kernel_each_mask_kind_takes_on_cpu(kind, monkeypatch):
     ran.clear()
     with torch.no_grad():
         sink_flex_attention_forward(_Module(4, 2), q, k, v, mask, s_aux=sinks.to(dtype) if with_sinks else None)
+    assert ran == ["blockwise"]
+
+
+def _tree_row(root=70, mid=40):
+    """A row as the GRPO packer lays it out: a three-level prefix tree (an episode that ends where another goes on,
+    two that part later) and a separate document. Returns (position, reach, paths)."""
+    from trainer.packing import make_units
+
+    g = torch.Generator().manual_seed(3)
+    ids = lambda n: torch.randint(0, 50, (n,), generator=g)  # noqa: E731
+    shared, middle = ids(root), ids(mid)
+    seqs = [torch.cat([shared, middle, ids(30)]), torch.cat([shared, middle, ids(55)]), torch.cat([shared, ids(45)]),
+            torch.cat([shared, middle]), 100 + ids(50)]
+    units, _ = make_units(seqs, share=True)
+    offsets = [0, len(units[0])]
+    paths = {m: u.paths[m] + o for u, o in zip(units, offsets, strict=True) for m in u.members}
+    position = torch.cat([u.position for u in units])
+    reach = torch.cat([u.reach + o for u, o in zip(units, offsets, strict=True)])
+    return position, reach, paths
+
+
+@pytest.mark.parametrize("with_sinks", [True, False], ids=["sinks", "no-sinks"])
+def test_prefix_tree_on_the_cpu_flash_kernel_matches_the_reference_with_every_gradient(with_sinks, monkeypatch):
+    """A packed prefix-tree row without a window (a full-attention layer of the GRPO update) runs as dense parts on
+    the CPU flash kernel, merged by lse: equal to the fp64 reference built from the sequences' paths, and so are the
+    q, k, v and sink gradients."""
+    from modeling_sinkmoe.sink_flex import attention, prefix_tree_block_mask, sdpa
+
+    position, reach, paths = _tree_row()
+    length = position.shape[0]
+    mask = prefix_tree_block_mask(position, reach, None, 0)
+    parts = []
+    monkeypatch.setattr(attention, "blockwise_attention", None)  # must not run
+    real = sdpa.FlashPartsCPU.apply
+    monkeypatch.setattr(sdpa.FlashPartsCPU, "apply", lambda *a: parts.append(a[5]) or real(*a))
+    q, k, v, sinks = _inputs(1, 8, 2, length, length, seed=7)
+    sinks = sinks if with_sinks else None
+    scale = 0.6 * D**-0.5
+    out, _ = sink_flex_attention_forward(_Module(8, 2), q, k, v, mask, scaling=scale, s_aux=sinks)
+    # root, the middle node, its two leaves, the ended episode's sibling branch, the separate document
+    assert len(parts) == 1 and sum(len(spans) for *_, spans in parts[0]) > len(parts[0]) >= 5
+    visible = reference_tree_visible(length, position, paths)[None, None]
+    ref = reference_attention(q, k, v, visible, sinks, scale=scale).transpose(1, 2)
+    torch.testing.assert_close(out.double(), ref, atol=1e-5, rtol=0)
+    grad = torch.randn(ref.shape, generator=torch.Generator().manual_seed(4), dtype=ref.dtype)
+    params = [t for t in (q, k, v, sinks) if t is not None]
+    want = torch.autograd.grad((ref * grad).sum(), params)
+    got = torch.autograd.grad((out * grad).sum(), params)
+    for name, g_got, g_want in zip("qkvs", got, want, strict=False):
+        assert g_want.abs().max() > 1e-3, name
+        assert (g_got.double() - g_want).abs().max() <= 1e-5, (name, (g_got.double() - g_want).abs().max().item())
+
+
+# name: (window, prefix), sinks, dtype, the kernel a packed prefix-tree row takes on CPU with kernel choice "auto"
+TREE_KERNEL_CHOICE = {
+    "full layer, sinks": ((None, 0), True, torch.float32, "flash parts"),
+    "full layer, no sinks": ((None, 0), False, torch.float32, "flash parts"),
+    "window longer than every path, sinks": ((1000, 4), True, torch.float32, "flash parts"),
+    "sliding window, sinks": ((9, 0), True, torch.float32, "blockwise"),
+    "sliding window + visible prefix, no sinks": ((9, 4), False, torch.float32, "blockwise"),
+    "full layer, sinks, bf16": ((None, 0), True, torch.bfloat16, "blockwise"),
+}
+
+
+@pytest.mark.parametrize("kind", TREE_KERNEL_CHOICE)
+def test_which_kernel_a_prefix_tree_row_takes_on_cpu(kind, monkeypatch):
+    from modeling_sinkmoe.sink_flex import attention, prefix_tree_block_mask, sdpa
+
+    (window, prefix), with_sinks, dtype, expected = TREE_KERNEL_CHOICE[kind]
+    position, reach, paths = _tree_row(root=20, mid=10)
+    length = position.shape[0]
+    ran, real = [], sdpa.FlashPartsCPU.apply
+    monkeypatch.setattr(attention, "blockwise_attention",
+                        lambda *a, **kw: ran.append("blockwise") or blockwise.blockwise_attention(*a, **kw))
+    monkeypatch.setattr(sdpa.FlashPartsCPU, "apply", lambda *a: ran.append("flash parts") or real(*a))
+    q, k, v, sinks = _inputs(1, 4, 2, length, length, dtype=dtype)
+    mask = prefix_tree_block_mask(position, reach, window, prefix)
+    s_aux = sinks.to(dtype) if with_sinks else None
+    out, _ = sink_flex_attention_forward(_Module(4, 2), q, k, v, mask, s_aux=s_aux)
+    assert ran == [expected]
+    visible = reference_tree_visible(length, position, paths, window, prefix)[None, None]
+    ref = reference_attention(q, k, v, visible, s_aux).transpose(1, 2)
+    assert (out.double() - ref).abs().max() < (1e-5 if dtype == torch.float32 else 5e-2)
+    monkeypatch.setenv("SINK_FLEX_KERNEL", "blockwise")  # a forced kernel runs as forced
+    ran.clear()
+    sink_flex_attention_forward(_Module(4, 2), q, k, v, mask, s_aux=s_aux)
     assert ran == ["blockwise"]

@@ -8,6 +8,8 @@ get plain attention. The dispatcher picks one kernel per call (:func:`select_ker
 * plain causal over each row's contiguous real tokens (training and prefill without a window shorter than the row),
   kernel choice ``auto``: PyTorch's fused SDPA (:mod:`.sdpa`), for models without sinks on any device, and with
   sinks on CPU in fp32 (its flash kernel's lse gives the sink rescale);
+* a prefix-tree row without a window that bites (the packer's full-attention layers), kernel choice ``auto``, CPU
+  fp32, with or without sinks: the CPU flash kernel once per (tree segment, key span), merged by lse (:mod:`.sdpa`);
 * ``flex``: compiled FlexAttention (:mod:`.flex_cuda`), the default on CUDA; never run uncompiled there;
 * ``blockwise``: exact row-block / key-chunk attention in plain PyTorch (:mod:`.blockwise`), the default on CPU and
   the decode path (few queries, no grad) everywhere; also what a dense 4D tensor mask runs on.
@@ -28,6 +30,7 @@ from transformers import AttentionInterface, AttentionMaskInterface
 from transformers.masking_utils import bidirectional_mask_function, causal_mask_function, prepare_padding_mask
 
 from . import flex_cuda
+from .blocks import PrefixTreeBlockMask
 from .blockwise import blockwise_attention
 from .masks import (
     SinkFlexMask,
@@ -37,7 +40,7 @@ from .masks import (
     real_spans,
     visible_prefix_length,
 )
-from .sdpa import fused_sinks_supported, sdpa_causal
+from .sdpa import flash_parts_supported, flash_tree, sdpa_causal
 
 __all__ = ["KERNELS", "KERNEL_ENV", "common_dtype", "compiles_flex", "select_kernel", "sink_flex_attention_forward", "sink_flex_mask", "sink_rescale",
            "to_mask"]
@@ -155,6 +158,15 @@ def _plain_causal_rows(mask, query, key) -> list[tuple[int, int]] | None:
     return mask.cache["causal_rows"]
 
 
+def _tree_segments(mask, query, key):
+    """The dense parts of a windowless prefix-tree row (the packer's masks of full-attention layers), else None."""
+    if not isinstance(mask, PrefixTreeBlockMask) or mask.segments is None or query.shape[0] != 1:
+        return None
+    if tuple(mask.seq_lengths) != (query.shape[2], key.shape[2]) or query.shape[2] != key.shape[2]:
+        return None
+    return mask.segments
+
+
 def sink_flex_attention_forward(
     module: torch.nn.Module,
     query: torch.Tensor,
@@ -189,9 +201,11 @@ def sink_flex_attention_forward(
     kernel = select_kernel(choice, query, needs_grad)
 
     # a forced kernel runs as forced
-    fused = choice == "auto" and (s_aux is None or fused_sinks_supported(query, key, value, s_aux))
-    if fused and (rows := _plain_causal_rows(mask, query, key)) is not None:
+    flash = choice == "auto" and flash_parts_supported(query, key, value, s_aux)
+    if (flash or choice == "auto" and s_aux is None) and (rows := _plain_causal_rows(mask, query, key)) is not None:
         return sdpa_causal(query, key, value, rows, scale, s_aux).transpose(1, 2).contiguous(), None
+    if flash and (segments := _tree_segments(mask, query, key)) is not None:
+        return flash_tree(query, key, value, segments, scale, s_aux).transpose(1, 2).contiguous(), None
     if kernel == "flex" and not isinstance(mask, torch.Tensor):
         out = _flex(query, key, value, mask, scale, s_aux)
     else:

@@ -26,10 +26,13 @@ __all__ = [
     "ordered",
     "plan",
     "plan_for",
+    "PrefixTreeBlockMask",
+    "Segments",
     "prefix_tree_block_mask",
     "prefix_tree_structure",
     "structure",
     "tile_kinds",
+    "tree_segments",
     "with_sink_block",
 ]
 
@@ -187,8 +190,47 @@ def plan_for(mask: SinkFlexMask, q_block: int, kv_block: int, kv_chunk: int) -> 
     return mask.cache[key]
 
 
+Segments = list[tuple[int, int, list[tuple[int, int]]]]  # (q0, q1, [(k0, k1) of its ancestors, ...])
+
+
+def tree_segments(reach: torch.Tensor) -> Segments:
+    """A windowless prefix-tree row (:func:`~.masks.prefix_tree_mask`) as dense parts: each run ``[q0, q1)`` of equal
+    reach (a node, or a node and its only child) sees the runs on its path to the root in full, and itself causally.
+
+    Why runs are enough: subtrees are nested index ranges, so a key before the run has a reach either <= q0 (not on
+    the path of any query in the run) or >= q1 (on the path of all of them). Ancestors found by a depth-first stack;
+    adjacent ones are merged into one key span.
+    """
+    values = reach.tolist()
+    segments: Segments = []
+    path: list[tuple[int, int, int]] = []  # (first, end, reach) of the runs on the current run's path
+    start = 0
+    for i in range(1, len(values) + 1):
+        if i < len(values) and values[i] == values[start]:
+            continue
+        while path and path[-1][2] <= start:
+            path.pop()
+        spans: list[tuple[int, int]] = []
+        for k0, k1, _ in path:
+            if spans and spans[-1][1] == k0:
+                spans[-1] = (spans[-1][0], k1)
+            else:
+                spans.append((k0, k1))
+        segments.append((start, i, spans))
+        path.append((start, i, values[start]))
+        start = i
+    return segments
+
+
+class PrefixTreeBlockMask(BlockMask):
+    """A :func:`prefix_tree_block_mask`: a BlockMask that also carries its row's tree, so that a kernel can run a
+    windowless tree as dense parts (``segments``, None where the window or prefix bites)."""
+
+    segments: Segments | None = None
+
+
 def prefix_tree_block_mask(position: torch.Tensor, reach: torch.Tensor, window: int | None, prefix: int,
-                           block: int = 128) -> BlockMask:
+                           block: int = 128) -> PrefixTreeBlockMask:
     """:func:`~.masks.prefix_tree_mask` as a ``[1, 1, L, L]`` BlockMask: a tile is visited when some pair in it may
     be visible, and marked full only when every pair is."""
     length = position.shape[0]
@@ -198,4 +240,8 @@ def prefix_tree_block_mask(position: torch.Tensor, reach: torch.Tensor, window: 
     tail = -length % block + block
     mask_mod = prefix_tree_mask(torch.nn.functional.pad(position, (0, tail), value=_FAR),
                                 torch.nn.functional.pad(reach, (0, tail), value=0), window, prefix)
-    return BlockMask.from_kv_blocks(*tables, BLOCK_SIZE=block, mask_mod=mask_mod, seq_lengths=(length, length))
+    mask = PrefixTreeBlockMask.from_kv_blocks(*tables, BLOCK_SIZE=block, mask_mod=mask_mod,
+                                              seq_lengths=(length, length))
+    if window is None or length == 0 or int(position.max()) < window:  # the window never bites: path only
+        mask.segments = tree_segments(reach)
+    return mask

@@ -1,64 +1,103 @@
-"""The fused kernels of ``sink_flex``: PyTorch's SDPA for plain causal attention over each row's real tokens, and,
-for sinks on CPU in fp32, its flash kernel plus the sink rescale from the kernel's own log-sum-exp.
+"""The fused kernels of ``sink_flex``: PyTorch's SDPA for plain causal attention over each row's real tokens, and
+PyTorch's CPU flash kernel for attention that decomposes into dense parts (with sinks, or a prefix tree), merged
+and sink-rescaled from the kernel's own log-sum-exp.
 
 Exact, and memory linear in S. Which calls may take them is the dispatcher's decision (:mod:`.attention`); masks
-other than plain causal (sliding windows shorter than the row, a visible prefix, prefix trees) never reach here.
+that do not decompose into a few dense parts (sliding windows shorter than the row, a visible prefix) never reach here.
 """
 
 from __future__ import annotations
 
 import torch
 
-__all__ = ["FlashSinksCPU", "fused_sinks_supported", "sdpa_causal"]
+__all__ = ["FlashPartsCPU", "Parts", "flash_parts_supported", "flash_tree", "sdpa_causal"]
+
+# For each query segment: (batch rows, first query, end query, [(first key, end key, causal), ...]). ``causal`` is
+# top-left aligned, as the kernel's: used for a segment's own keys, which start at its first query.
+Parts = list[tuple[slice, int, int, list[tuple[int, int, bool]]]]
+
+_flash = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu
+_flash_backward = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward
 
 
-class FlashSinksCPU(torch.autograd.Function):
-    """Causal attention with a zero-value sink on PyTorch's CPU flash kernel: ``O = sigmoid(lse - s) * O_flash``.
+class FlashPartsCPU(torch.autograd.Function):
+    """Attention as a union of dense parts on PyTorch's CPU flash kernel, with an optional zero-value sink.
 
-    The kernel returns the log-sum-exp it computed, so the sink costs one elementwise rescale. Backward: with
-    ``w = sigmoid(lse - s)`` and ``F = w * O``, the flash backward run on ``grad_out = w * g`` and ``out = F`` gives the
-    exact dq/dk/dv (its ``rowsum(grad_out * out)`` term then carries the sink's share of d lse as well), and
-    ``ds = -sum(rowsum(g * F) * (1 - w))``. A private ATen op (PyTorch keeps it for its own SDPA dispatch): SDPA's
-    public function returns no lse, and without it the sink would need a second pass over the keys.
+    Each query segment attends each of its key spans in one kernel call; the calls' outputs merge by their
+    log-sum-exps (``O = sum_i exp(lse_i - L) O_i``, ``L = logsumexp_i lse_i``), which is exact, and the sink costs one
+    rescale: ``F = w * O`` with ``w = sigmoid(L - s)``. Queries in no segment get zeros.
+
+    Backward: the flash backward of each part, run with the union's ``out = F``, ``lse = L`` and ``grad_out = w * g``,
+    recomputes the union's probabilities on that part's keys, and its ``rowsum(grad_out * out)`` term carries the
+    sink's share of d L, so the parts' dq/dk/dv sum to the exact gradients; ``ds = -sum(rowsum(g * F) * (1 - w))``.
+    A private ATen op (PyTorch keeps it for its own SDPA dispatch): SDPA's public function returns no lse, and
+    without it neither the merge nor the sink is possible in one pass over the keys.
     """
 
     @staticmethod
-    def forward(ctx, query, key, value, sinks, scale):
-        out, lse = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu(query, key, value, 0.0, True, scale=scale)
-        w = torch.sigmoid(lse - sinks[:, None])
+    def forward(ctx, query, key, value, sinks, scale, parts: Parts):
+        out = query.new_zeros(*query.shape[:3], value.shape[-1])
+        lse = query.new_full(query.shape[:3], float("-inf"))
+        for rows, q0, q1, spans in parts:
+            pieces = [_flash(query[rows, :, q0:q1], key[rows, :, k0:k1], value[rows, :, k0:k1], 0.0, causal,
+                             scale=scale) for k0, k1, causal in spans]
+            if len(pieces) == 1:
+                out[rows, :, q0:q1], lse[rows, :, q0:q1] = pieces[0]
+                continue
+            lses = torch.stack([piece[1] for piece in pieces])
+            total = torch.logsumexp(lses, 0)
+            weights = (lses - total).exp_().unsqueeze(-1)
+            out[rows, :, q0:q1] = sum(w * piece[0] for w, piece in zip(weights, pieces, strict=True))
+            lse[rows, :, q0:q1] = total
+        w = torch.ones_like(lse) if sinks is None else torch.sigmoid(lse - sinks[:, None])
         final = out * w.unsqueeze(-1)
         ctx.save_for_backward(query, key, value, final, lse, w)
-        ctx.scale = scale
+        ctx.scale, ctx.parts, ctx.sinks = scale, parts, sinks is not None
         return final
 
     @staticmethod
     def backward(ctx, grad):
         query, key, value, final, lse, w = ctx.saved_tensors
-        dq, dk, dv = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward(
-            grad * w.unsqueeze(-1), query, key, value, final, lse, 0.0, True, scale=ctx.scale)
-        dsinks = -((grad * final).sum(-1) * (1 - w)).sum((0, 2))
-        return dq, dk, dv, dsinks, None
+        grad_out = grad * w.unsqueeze(-1)
+        dq, dk, dv = torch.zeros_like(query), torch.zeros_like(key), torch.zeros_like(value)
+        for rows, q0, q1, spans in ctx.parts:
+            queries = (rows, slice(None), slice(q0, q1))
+            for k0, k1, causal in spans:
+                keys = (rows, slice(None), slice(k0, k1))
+                dq_part, dk_part, dv_part = _flash_backward(
+                    grad_out[queries], query[queries], key[keys], value[keys], final[queries], lse[queries], 0.0,
+                    causal, scale=ctx.scale)
+                dq[queries] += dq_part
+                dk[keys] += dk_part
+                dv[keys] += dv_part
+        dsinks = -((grad * final).sum(-1) * (1 - w)).sum((0, 2)) if ctx.sinks else None
+        return dq, dk, dv, dsinks, None, None
 
 
-def fused_sinks_supported(query, key, value, sinks) -> bool:
-    """Sinks run on the CPU flash kernel in fp32 outside autocast (bf16 would round the output twice: once in the
-    kernel, once after the rescale); elsewhere they take the blockwise or flex kernel."""
-    return (query.device.type == "cpu" and not torch.is_autocast_enabled("cpu")
-            and all(t.dtype == torch.float32 for t in (query, key, value, sinks)))
+def flash_parts_supported(query, key, value, sinks) -> bool:
+    """The CPU flash kernel takes parts and sinks in fp32 outside autocast (bf16 would round each part's output and
+    then the merge and the rescale); elsewhere they take the blockwise or flex kernel."""
+    tensors = (query, key, value) if sinks is None else (query, key, value, sinks)
+    return query.device.type == "cpu" and not torch.is_autocast_enabled("cpu") and all(
+        t.dtype == torch.float32 for t in tensors)
 
 
 def sdpa_causal(query, key, value, rows, scale, sinks=None) -> torch.Tensor:
     """Plain causal: PyTorch's fused SDPA (flash on CPU and CUDA; memory linear in S), per row's real span; with
-    sinks, the CPU flash kernel and its lse (:class:`FlashSinksCPU`).
+    sinks, the CPU flash kernel and its lse (:class:`FlashPartsCPU`, one causal part per row).
 
     Exact, and the same kernel transformers' ``sdpa`` backend runs for unpadded batches; padded batches run one
     call per row over its real tokens instead of materializing a [B, 1, S, S] mask.
     """
+    if sinks is not None:
+        everything = slice(None)
+        parts = [(everything, 0, key.shape[2], [(0, key.shape[2], True)])] if all(
+            r == (0, key.shape[2]) for r in rows) else [
+            (slice(b, b + 1), start, end, [(start, end, True)]) for b, (start, end) in enumerate(rows) if end > start]
+        return FlashPartsCPU.apply(query, key, value, sinks, scale, parts)
     gqa = query.shape[1] != key.shape[1]
 
     def attend(q, k, v):
-        if sinks is not None:
-            return FlashSinksCPU.apply(q, k, v, sinks, scale)
         return torch.nn.functional.scaled_dot_product_attention(q, k, v, is_causal=True, scale=scale, enable_gqa=gqa)
 
     if all(r == (0, key.shape[2]) for r in rows):
@@ -69,3 +108,12 @@ def sdpa_causal(query, key, value, rows, scale, sinks=None) -> torch.Tensor:
             span = slice(start, end)
             out[b, :, span] = attend(query[b : b + 1, :, span], key[b : b + 1, :, span], value[b : b + 1, :, span])[0]
     return out
+
+
+def flash_tree(query, key, value, segments, scale, sinks=None) -> torch.Tensor:
+    """A prefix-tree row (batch 1) on the CPU flash kernel: each segment (:func:`.blocks.tree_segments`) attends its
+    ancestors' keys in full and its own keys causally, merged exactly (:class:`FlashPartsCPU`)."""
+    every = slice(None)
+    parts = [(every, q0, q1, [*((k0, k1, False) for k0, k1 in ancestors), (q0, q1, True)])
+             for q0, q1, ancestors in segments]
+    return FlashPartsCPU.apply(query, key, value, sinks, scale, parts)
