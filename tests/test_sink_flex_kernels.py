@@ -246,6 +246,42 @@ def test_bad_input_errors():
         sink_flex_attention_forward(module, q[:, :3], k, v, None)
 
 
+# Masks that are dense parts beyond plain causal (batch, heads, kv_heads, q_len, kv_len, window, prefix, left padding)
+DENSE_PARTS = {
+    "prefill after a cache, left padding": (2, 8, 2, 50, 300, None, 0, 23),
+    "decode, 3 queries": (2, 4, 2, 3, 300, None, 0, 23),
+    "decode, sliding window + visible prefix, left padding": (2, 4, 2, 1, 300, 37, 5, 23),
+    "decode, sliding window, MQA": (1, 4, 1, 1, 300, 37, 0, 0),
+    "window covering the keys, visible prefix": (2, 4, 2, 300, 300, 400, 3, 9),
+}
+
+
+@pytest.mark.parametrize("with_sinks", [True, False], ids=["sinks", "no-sinks"])
+@pytest.mark.parametrize("case", DENSE_PARTS)
+def test_dense_parts_on_the_cpu_flash_kernel_match_the_reference_with_every_gradient(case, with_sinks, monkeypatch):
+    """Prefill after a cache and decode (with a window, a single query) are dense parts: the CPU flash kernel, one
+    call per part, merged by lse; equal to the fp64 reference on every real query, and so are the gradients."""
+    from modeling_sinkmoe.sink_flex import attention
+
+    b, h, hkv, sq, skv, window, prefix, left = DENSE_PARTS[case]
+    q, k, v, sinks = _inputs(b, h, hkv, sq, skv, seed=11)
+    sinks = sinks if with_sinks else None
+    mask, visible = _mask_for(b, sq, skv, window, prefix, _padding(b, skv, left))
+    monkeypatch.setattr(attention, "blockwise_attention", None)  # must not run
+    scale = 0.8 * D**-0.5
+    out, _ = sink_flex_attention_forward(_Module(h, hkv), q, k, v, mask, scaling=scale, s_aux=sinks)
+    rows = _valid_rows(visible).transpose(1, 2)
+    ref = reference_attention(q, k, v, visible, sinks, scale=scale).transpose(1, 2)
+    torch.testing.assert_close(out.double() * rows, ref * rows, atol=1e-5, rtol=0)
+    grad = torch.randn(ref.shape, generator=torch.Generator().manual_seed(2), dtype=ref.dtype)
+    params = [t for t in (q, k, v, sinks) if t is not None]
+    want = torch.autograd.grad((ref * grad * rows).sum(), params)
+    got = torch.autograd.grad((out * grad * rows).sum(), params)
+    for name, g_got, g_want in zip("qkvs", got, want, strict=False):
+        assert g_want.abs().max() > 1e-3, name
+        assert (g_got.double() - g_want).abs().max() <= 1e-5, (name, (g_got.double() - g_want).abs().max().item())
+
+
 # Plain causal masks (one row's real tokens contiguous, no window shorter than the row): (batch, heads, kv_heads,
 # length, left padding of row 1).
 PLAIN_CAUSAL = [(1, 4, 4, 300, 0), (2, 4, 2, 300, 0), (2, 8, 2, 129, 70), (2, 4, 1, 257, 3)]
@@ -283,14 +319,19 @@ def test_sinks_on_the_cpu_flash_kernel_match_the_reference_with_every_gradient(c
 # name: (SinkFlexMask arguments beyond batch 2 / length 300: window, prefix, left padding, queries), sinks, dtype,
 # the kernel that runs on CPU with kernel choice "auto".
 KERNEL_CHOICE = {
-    "causal, sinks": ((None, 0, 0, 300), True, torch.float32, "flash+sinks"),
+    "causal, sinks": ((None, 0, 0, 300), True, torch.float32, "flash parts"),
     "causal, no sinks": ((None, 0, 0, 300), False, torch.float32, "sdpa"),
-    "left padding, sinks": ((None, 0, 9, 300), True, torch.float32, "flash+sinks"),
-    "window covering the row, sinks": ((300, 0, 0, 300), True, torch.float32, "flash+sinks"),
+    "left padding, sinks": ((None, 0, 9, 300), True, torch.float32, "flash parts"),
+    "window covering the row, sinks": ((300, 0, 0, 300), True, torch.float32, "flash parts"),
     "sliding window, sinks": ((37, 0, 0, 300), True, torch.float32, "blockwise"),
     "sliding window, no sinks": ((37, 0, 0, 300), False, torch.float32, "blockwise"),
     "sliding window + visible prefix, sinks": ((37, 4, 0, 300), True, torch.float32, "blockwise"),
-    "decode (3 queries), sinks": ((None, 0, 0, 3), True, torch.float32, "blockwise"),
+    "decode (3 queries), sinks": ((None, 0, 0, 3), True, torch.float32, "flash parts"),
+    "decode (3 queries), no sinks": ((None, 0, 9, 3), False, torch.float32, "flash parts"),
+    "decode (1 query), sliding window + visible prefix, left padding, sinks": ((37, 4, 9, 1), True, torch.float32,
+                                                                               "flash parts"),
+    "decode (3 queries), sliding window, sinks": ((37, 0, 0, 3), True, torch.float32, "blockwise"),
+    "prefill after a cache (50 queries), left padding, sinks": ((None, 0, 9, 50), True, torch.float32, "flash parts"),
     "causal, sinks, bf16": ((None, 0, 0, 300), True, torch.bfloat16, "blockwise"),
 }
 
@@ -306,7 +347,7 @@ def test_which_kernel_each_mask_kind_takes_on_cpu(kind, monkeypatch):
         return lambda *a, **kw: ran.append(name) or fn(*a, **kw)
 
     monkeypatch.setattr(attention, "blockwise_attention", spy("blockwise", attention.blockwise_attention))
-    monkeypatch.setattr(sdpa.FlashPartsCPU, "apply", spy("flash+sinks", sdpa.FlashPartsCPU.apply))
+    monkeypatch.setattr(sdpa.FlashPartsCPU, "apply", spy("flash parts", sdpa.FlashPartsCPU.apply))
     monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention",
                         spy("sdpa", torch.nn.functional.scaled_dot_product_attention))
     q, k, v, sinks = _inputs(2, 4, 2, queries, 300, dtype=dtype)

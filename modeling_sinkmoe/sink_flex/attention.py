@@ -5,14 +5,16 @@ Semantics are eager attention with a zero-value sink logit ``s_h`` per head: ``O
 ``config.visible_prefix_length`` on sliding layers, 0 for models without it). Models without sinks (``s_aux=None``)
 get plain attention. The dispatcher picks one kernel per call (:func:`select_kernel`):
 
-* plain causal over each row's contiguous real tokens (training and prefill without a window shorter than the row),
-  kernel choice ``auto``: PyTorch's fused SDPA (:mod:`.sdpa`), for models without sinks on any device, and with
-  sinks on CPU in fp32 (its flash kernel's lse gives the sink rescale);
-* a prefix-tree row without a window that bites (the packer's full-attention layers), kernel choice ``auto``, CPU
-  fp32, with or without sinks: the CPU flash kernel once per (tree segment, key span), merged by lse (:mod:`.sdpa`);
+* kernel choice ``auto``, plain causal over each row's contiguous real tokens, no sinks: PyTorch's fused SDPA
+  (:mod:`.sdpa`), on any device;
+* kernel choice ``auto``, CPU, fp32, any mask that is a few dense parts (:mod:`.blocks`): causal training rows,
+  prefill after a cache, decode (a single query also under a sliding window and prefix), prefix-tree rows without
+  a window that bites (the packer's full-attention layers): PyTorch's CPU flash kernel once per part, merged by its
+  lse, which also gives the sink rescale (:mod:`.sdpa`), with or without sinks;
 * ``flex``: compiled FlexAttention (:mod:`.flex_cuda`), the default on CUDA; never run uncompiled there;
-* ``blockwise``: exact row-block / key-chunk attention in plain PyTorch (:mod:`.blockwise`), the default on CPU and
-  the decode path (few queries, no grad) everywhere; also what a dense 4D tensor mask runs on.
+* ``blockwise``: exact row-block / key-chunk attention in plain PyTorch (:mod:`.blockwise`), on CPU what the flash
+  kernel does not take (a sliding window's band, packed documents with one, unrecognized mask functions, bf16), the
+  decode path (few queries, no grad) on CUDA; also what a dense 4D tensor mask runs on.
 
 Override with the env var ``SINK_FLEX_KERNEL=flex|blockwise|auto`` (wins) or a config attribute ``sink_flex_kernel``.
 
@@ -30,7 +32,7 @@ from transformers import AttentionInterface, AttentionMaskInterface
 from transformers.masking_utils import bidirectional_mask_function, causal_mask_function, prepare_padding_mask
 
 from . import flex_cuda
-from .blocks import PrefixTreeBlockMask
+from .blocks import PrefixTreeBlockMask, mask_parts
 from .blockwise import blockwise_attention
 from .masks import (
     SinkFlexMask,
@@ -40,7 +42,7 @@ from .masks import (
     real_spans,
     visible_prefix_length,
 )
-from .sdpa import flash_parts_supported, flash_tree, sdpa_causal
+from .sdpa import flash_parts, flash_parts_supported, sdpa_causal
 
 __all__ = ["KERNELS", "KERNEL_ENV", "common_dtype", "compiles_flex", "select_kernel", "sink_flex_attention_forward", "sink_flex_mask", "sink_rescale",
            "to_mask"]
@@ -158,13 +160,14 @@ def _plain_causal_rows(mask, query, key) -> list[tuple[int, int]] | None:
     return mask.cache["causal_rows"]
 
 
-def _tree_segments(mask, query, key):
-    """The dense parts of a windowless prefix-tree row (the packer's masks of full-attention layers), else None."""
-    if not isinstance(mask, PrefixTreeBlockMask) or mask.segments is None or query.shape[0] != 1:
-        return None
-    if tuple(mask.seq_lengths) != (query.shape[2], key.shape[2]) or query.shape[2] != key.shape[2]:
-        return None
-    return mask.segments
+def _dense_parts(mask, query, key):
+    """The mask as dense parts (:mod:`.blocks`) when it is one, for these queries and keys, else None."""
+    if isinstance(mask, PrefixTreeBlockMask):
+        lengths_match = tuple(mask.seq_lengths) == (query.shape[2], key.shape[2]) == (key.shape[2],) * 2
+        return mask.parts if lengths_match and query.shape[0] == 1 else None
+    if isinstance(mask, SinkFlexMask) and (mask.q_len, mask.kv_len) == (query.shape[2], key.shape[2]):
+        return mask_parts(mask)
+    return None
 
 
 def sink_flex_attention_forward(
@@ -201,11 +204,12 @@ def sink_flex_attention_forward(
     kernel = select_kernel(choice, query, needs_grad)
 
     # a forced kernel runs as forced
-    flash = choice == "auto" and flash_parts_supported(query, key, value, s_aux)
-    if (flash or choice == "auto" and s_aux is None) and (rows := _plain_causal_rows(mask, query, key)) is not None:
-        return sdpa_causal(query, key, value, rows, scale, s_aux).transpose(1, 2).contiguous(), None
-    if flash and (segments := _tree_segments(mask, query, key)) is not None:
-        return flash_tree(query, key, value, segments, scale, s_aux).transpose(1, 2).contiguous(), None
+    auto = choice == "auto"
+    if auto and s_aux is None and (rows := _plain_causal_rows(mask, query, key)) is not None:
+        return sdpa_causal(query, key, value, rows, scale).transpose(1, 2).contiguous(), None
+    if auto and flash_parts_supported(query, key, value, s_aux) and (
+            parts := _dense_parts(mask, query, key)) is not None:
+        return flash_parts(query, key, value, parts, scale, s_aux).transpose(1, 2).contiguous(), None
     if kernel == "flex" and not isinstance(mask, torch.Tensor):
         out = _flex(query, key, value, mask, scale, s_aux)
     else:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from torch.nn.attention.flex_attention import BlockMask
 
-from .masks import SinkFlexMask, prefix_tree_mask
+from .masks import SinkFlexMask, prefix_tree_mask, real_spans
 
 __all__ = [
     "Plan",
@@ -27,12 +27,13 @@ __all__ = [
     "plan",
     "plan_for",
     "PrefixTreeBlockMask",
-    "Segments",
+    "Parts",
     "prefix_tree_block_mask",
     "prefix_tree_structure",
     "structure",
     "tile_kinds",
-    "tree_segments",
+    "mask_parts",
+    "tree_parts",
     "with_sink_block",
 ]
 
@@ -190,19 +191,24 @@ def plan_for(mask: SinkFlexMask, q_block: int, kv_block: int, kv_chunk: int) -> 
     return mask.cache[key]
 
 
-Segments = list[tuple[int, int, list[tuple[int, int]]]]  # (q0, q1, [(k0, k1) of its ancestors, ...])
+# Attention as dense parts, for kernels that run each part as one dense call and merge them by lse: for each
+# segment of queries, (batch rows, first query, end query, [(first key, end key, causal), ...]). ``causal`` is
+# top-left aligned, as the kernels' is: query q0 + i sees keys up to k0 + i.
+Parts = list[tuple[slice, int, int, list[tuple[int, int, bool]]]]
+_EVERY_ROW = slice(None)
 
 
-def tree_segments(reach: torch.Tensor) -> Segments:
-    """A windowless prefix-tree row (:func:`~.masks.prefix_tree_mask`) as dense parts: each run ``[q0, q1)`` of equal
-    reach (a node, or a node and its only child) sees the runs on its path to the root in full, and itself causally.
+def tree_parts(reach: torch.Tensor) -> Parts:
+    """A windowless prefix-tree row (:func:`~.masks.prefix_tree_mask`, batch 1) as dense parts: each run ``[q0, q1)``
+    of equal reach (a node, or a node and its only child) sees the runs on its path to the root in full, and itself
+    causally.
 
     Why runs are enough: subtrees are nested index ranges, so a key before the run has a reach either <= q0 (not on
-    the path of any query in the run) or >= q1 (on the path of all of them). Ancestors found by a depth-first stack;
-    adjacent ones are merged into one key span.
+    the path of any query in the run) or >= q1 (on the path of all of them). Ancestors come from a depth-first
+    stack; adjacent ones merge into one key span.
     """
     values = reach.tolist()
-    segments: Segments = []
+    parts: Parts = []
     path: list[tuple[int, int, int]] = []  # (first, end, reach) of the runs on the current run's path
     start = 0
     for i in range(1, len(values) + 1):
@@ -210,23 +216,59 @@ def tree_segments(reach: torch.Tensor) -> Segments:
             continue
         while path and path[-1][2] <= start:
             path.pop()
-        spans: list[tuple[int, int]] = []
+        spans: list[tuple[int, int, bool]] = []
         for k0, k1, _ in path:
             if spans and spans[-1][1] == k0:
-                spans[-1] = (spans[-1][0], k1)
+                spans[-1] = (spans[-1][0], k1, False)
             else:
-                spans.append((k0, k1))
-        segments.append((start, i, spans))
+                spans.append((k0, k1, False))
+        parts.append((_EVERY_ROW, start, i, [*spans, (start, i, True)]))
         path.append((start, i, values[start]))
         start = i
-    return segments
+    return parts
+
+
+def mask_parts(mask: SinkFlexMask) -> Parts | None:
+    """An analytic mask whose queries are its last keys (training, prefill after a cache, decode) as dense parts, or
+    None: each row's real keys before its first real query in full, then the queries' own keys causally. A window
+    shorter than the keys leaves a band, which is dense only for a single query (decode): its window, and the
+    visible prefix before it. Cached on the mask (its layers share it)."""
+    if "parts" not in mask.cache:
+        mask.cache["parts"] = _mask_parts(mask)
+    return mask.cache["parts"]
+
+
+def _mask_parts(mask: SinkFlexMask) -> Parts | None:
+    q_len, kv_len, q_offset = mask.q_len, mask.kv_len, mask.q_offset
+    window = mask.window if mask.window is not None and mask.window < kv_len else None  # else it never bites
+    if not mask.analytic or mask.kv_offset or q_offset + q_len != kv_len or (window is not None and q_len != 1):
+        return None
+    rows = [(_EVERY_ROW, 0, kv_len)]
+    if mask.padding is not None:
+        if (spans := real_spans(mask.padding)) is None:
+            return None
+        rows = [(slice(b, b + 1), s, s + n) for b, (s, n) in enumerate(zip(*spans, strict=True))]
+    parts: Parts = []
+    for row, start, end in rows:
+        first = max(start, q_offset)  # the first real query's position
+        if first >= end:
+            continue
+        if window is None:
+            spans = [(start, first, False)] if first > start else []
+            spans.append((first, end, True))
+        else:  # one query, at position q_offset
+            low = max(start, q_offset - window + 1)
+            spans = [(start, min(mask.prefix, low), False)] if min(mask.prefix, low) > start else []
+            spans.append((low, q_offset + 1, False))
+        parts.append((row, first - q_offset, end - q_offset, spans))
+    return parts
 
 
 class PrefixTreeBlockMask(BlockMask):
-    """A :func:`prefix_tree_block_mask`: a BlockMask that also carries its row's tree, so that a kernel can run a
-    windowless tree as dense parts (``segments``, None where the window or prefix bites)."""
+    """A :func:`prefix_tree_block_mask`: a BlockMask that also carries its row's tree as dense parts
+    (:func:`tree_parts`), for kernels that run it that way; ``parts`` is None where the window or prefix bites."""
 
-    segments: Segments | None = None
+    parts: Parts | None = None
 
 
 def prefix_tree_block_mask(position: torch.Tensor, reach: torch.Tensor, window: int | None, prefix: int,
@@ -243,5 +285,5 @@ def prefix_tree_block_mask(position: torch.Tensor, reach: torch.Tensor, window: 
     mask = PrefixTreeBlockMask.from_kv_blocks(*tables, BLOCK_SIZE=block, mask_mod=mask_mod,
                                               seq_lengths=(length, length))
     if window is None or length == 0 or int(position.max()) < window:  # the window never bites: path only
-        mask.segments = tree_segments(reach)
+        mask.parts = tree_parts(reach)
     return mask

@@ -1,20 +1,18 @@
 """The fused kernels of ``sink_flex``: PyTorch's SDPA for plain causal attention over each row's real tokens, and
-PyTorch's CPU flash kernel for attention that decomposes into dense parts (with sinks, or a prefix tree), merged
-and sink-rescaled from the kernel's own log-sum-exp.
+PyTorch's CPU flash kernel for attention given as dense parts (:mod:`.blocks`: causal training rows, prefill after a
+cache, decode, prefix trees), merged and sink-rescaled from the kernel's own log-sum-exp.
 
 Exact, and memory linear in S. Which calls may take them is the dispatcher's decision (:mod:`.attention`); masks
-that do not decompose into a few dense parts (sliding windows shorter than the row, a visible prefix) never reach here.
+that are not a few dense parts (a sliding window's band over many queries, prefix trees with one) never reach here.
 """
 
 from __future__ import annotations
 
 import torch
 
-__all__ = ["FlashPartsCPU", "Parts", "flash_parts_supported", "flash_tree", "sdpa_causal"]
+from .blocks import Parts
 
-# For each query segment: (batch rows, first query, end query, [(first key, end key, causal), ...]). ``causal`` is
-# top-left aligned, as the kernel's: used for a segment's own keys, which start at its first query.
-Parts = list[tuple[slice, int, int, list[tuple[int, int, bool]]]]
+__all__ = ["FlashPartsCPU", "flash_parts", "flash_parts_supported", "sdpa_causal"]
 
 _flash = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu
 _flash_backward = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward
@@ -82,19 +80,19 @@ def flash_parts_supported(query, key, value, sinks) -> bool:
         t.dtype == torch.float32 for t in tensors)
 
 
-def sdpa_causal(query, key, value, rows, scale, sinks=None) -> torch.Tensor:
-    """Plain causal: PyTorch's fused SDPA (flash on CPU and CUDA; memory linear in S), per row's real span; with
-    sinks, the CPU flash kernel and its lse (:class:`FlashPartsCPU`, one causal part per row).
+def flash_parts(query, key, value, parts: Parts, scale: float, sinks=None) -> torch.Tensor:
+    """Attention given as dense parts (:mod:`.blocks`: a mask's or a prefix tree's) on the CPU flash kernel, with
+    an optional sink: :class:`FlashPartsCPU`."""
+    return FlashPartsCPU.apply(query, key, value, sinks, scale, parts)
+
+
+def sdpa_causal(query, key, value, rows, scale) -> torch.Tensor:
+    """Plain causal without sinks: PyTorch's fused SDPA (flash on CPU and CUDA; memory linear in S), per row's real
+    span.
 
     Exact, and the same kernel transformers' ``sdpa`` backend runs for unpadded batches; padded batches run one
     call per row over its real tokens instead of materializing a [B, 1, S, S] mask.
     """
-    if sinks is not None:
-        everything = slice(None)
-        parts = [(everything, 0, key.shape[2], [(0, key.shape[2], True)])] if all(
-            r == (0, key.shape[2]) for r in rows) else [
-            (slice(b, b + 1), start, end, [(start, end, True)]) for b, (start, end) in enumerate(rows) if end > start]
-        return FlashPartsCPU.apply(query, key, value, sinks, scale, parts)
     gqa = query.shape[1] != key.shape[1]
 
     def attend(q, k, v):
@@ -108,12 +106,3 @@ def sdpa_causal(query, key, value, rows, scale, sinks=None) -> torch.Tensor:
             span = slice(start, end)
             out[b, :, span] = attend(query[b : b + 1, :, span], key[b : b + 1, :, span], value[b : b + 1, :, span])[0]
     return out
-
-
-def flash_tree(query, key, value, segments, scale, sinks=None) -> torch.Tensor:
-    """A prefix-tree row (batch 1) on the CPU flash kernel: each segment (:func:`.blocks.tree_segments`) attends its
-    ancestors' keys in full and its own keys causally, merged exactly (:class:`FlashPartsCPU`)."""
-    every = slice(None)
-    parts = [(every, q0, q1, [*((k0, k1, False) for k0, k1 in ancestors), (q0, q1, True)])
-             for q0, q1, ancestors in segments]
-    return FlashPartsCPU.apply(query, key, value, sinks, scale, parts)
