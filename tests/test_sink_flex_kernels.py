@@ -291,15 +291,15 @@ PLAIN_CAUSAL = [(1, 4, 4, 300, 0), (2, 4, 2, 300, 0), (2, 8, 2, 129, 70), (2, 4,
 def test_sinks_on_the_cpu_flash_kernel_match_the_reference_with_every_gradient(case, monkeypatch):
     """Plain causal with sinks, fp32, CPU: the flash kernel plus the lse rescale (not blockwise), equal to the fp64
     reference on every real query, and so are the q, k, v and sink gradients."""
-    from modeling_sinkmoe.sink_flex import attention, sdpa
+    from modeling_sinkmoe.sink_flex import attention
 
     b, h, hkv, s, left = case
     q, k, v, sinks = _inputs(b, h, hkv, s, s, seed=5)
     mask, visible = _mask_for(b, s, s, None, 0, _padding(b, s, left))
     flash = []
     monkeypatch.setattr(attention, "blockwise_attention", None)  # must not run
-    real = sdpa.FlashPartsCPU.apply
-    monkeypatch.setattr(sdpa.FlashPartsCPU, "apply", lambda *a: flash.append(len(a[5])) or real(*a))
+    real = attention.flash_parts
+    monkeypatch.setattr(attention, "flash_parts", lambda *a: flash.append(len(a[3])) or real(*a))
     scale = 0.7 * D**-0.5  # not the default: a kernel that ignored it would show
     out, _ = sink_flex_attention_forward(_Module(h, hkv), q, k, v, mask, scaling=scale, s_aux=sinks)
     assert flash == [1 if not left else b]  # one part, or one per row over its real tokens
@@ -338,7 +338,7 @@ KERNEL_CHOICE = {
 
 @pytest.mark.parametrize("kind", KERNEL_CHOICE)
 def test_which_kernel_each_mask_kind_takes_on_cpu(kind, monkeypatch):
-    from modeling_sinkmoe.sink_flex import attention, sdpa
+    from modeling_sinkmoe.sink_flex import attention
 
     (window, prefix, left, queries), with_sinks, dtype, expected = KERNEL_CHOICE[kind]
     ran = []
@@ -347,7 +347,7 @@ def test_which_kernel_each_mask_kind_takes_on_cpu(kind, monkeypatch):
         return lambda *a, **kw: ran.append(name) or fn(*a, **kw)
 
     monkeypatch.setattr(attention, "blockwise_attention", spy("blockwise", attention.blockwise_attention))
-    monkeypatch.setattr(sdpa.FlashPartsCPU, "apply", spy("flash parts", sdpa.FlashPartsCPU.apply))
+    monkeypatch.setattr(attention, "flash_parts", spy("flash parts", attention.flash_parts))
     monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention",
                         spy("sdpa", torch.nn.functional.scaled_dot_product_attention))
     q, k, v, sinks = _inputs(2, 4, 2, queries, 300, dtype=dtype)
@@ -385,15 +385,15 @@ def test_prefix_tree_on_the_cpu_flash_kernel_matches_the_reference_with_every_gr
     """A packed prefix-tree row without a window (a full-attention layer of the GRPO update) runs as dense parts on
     the CPU flash kernel, merged by lse: equal to the fp64 reference built from the sequences' paths, and so are the
     q, k, v and sink gradients."""
-    from modeling_sinkmoe.sink_flex import attention, prefix_tree_block_mask, sdpa
+    from modeling_sinkmoe.sink_flex import attention, prefix_tree_block_mask
 
     position, reach, paths = _tree_row()
     length = position.shape[0]
     mask = prefix_tree_block_mask(position, reach, None, 0)
     parts = []
     monkeypatch.setattr(attention, "blockwise_attention", None)  # must not run
-    real = sdpa.FlashPartsCPU.apply
-    monkeypatch.setattr(sdpa.FlashPartsCPU, "apply", lambda *a: parts.append(a[5]) or real(*a))
+    real = attention.flash_parts
+    monkeypatch.setattr(attention, "flash_parts", lambda *a: parts.append(a[3]) or real(*a))
     q, k, v, sinks = _inputs(1, 8, 2, length, length, seed=7)
     sinks = sinks if with_sinks else None
     scale = 0.6 * D**-0.5
@@ -425,15 +425,15 @@ TREE_KERNEL_CHOICE = {
 
 @pytest.mark.parametrize("kind", TREE_KERNEL_CHOICE)
 def test_which_kernel_a_prefix_tree_row_takes_on_cpu(kind, monkeypatch):
-    from modeling_sinkmoe.sink_flex import attention, prefix_tree_block_mask, sdpa
+    from modeling_sinkmoe.sink_flex import attention, prefix_tree_block_mask
 
     (window, prefix), with_sinks, dtype, expected = TREE_KERNEL_CHOICE[kind]
     position, reach, paths = _tree_row(root=20, mid=10)
     length = position.shape[0]
-    ran, real = [], sdpa.FlashPartsCPU.apply
+    ran, real = [], attention.flash_parts
     monkeypatch.setattr(attention, "blockwise_attention",
                         lambda *a, **kw: ran.append("blockwise") or blockwise.blockwise_attention(*a, **kw))
-    monkeypatch.setattr(sdpa.FlashPartsCPU, "apply", lambda *a: ran.append("flash parts") or real(*a))
+    monkeypatch.setattr(attention, "flash_parts", lambda *a: ran.append("flash parts") or real(*a))
     q, k, v, sinks = _inputs(1, 4, 2, length, length, dtype=dtype)
     mask = prefix_tree_block_mask(position, reach, window, prefix)
     s_aux = sinks.to(dtype) if with_sinks else None

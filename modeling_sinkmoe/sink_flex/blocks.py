@@ -253,7 +253,9 @@ def _mask_parts(mask: SinkFlexMask) -> Parts | None:
         first = max(start, q_offset)  # the first real query's position
         if first >= end:
             continue
-        if window is None:
+        if window is None and end - first == 1:  # one real query: it sees every real key
+            spans = [(start, end, False)]
+        elif window is None:
             spans = [(start, first, False)] if first > start else []
             spans.append((first, end, True))
         else:  # one query, at position q_offset

@@ -34,29 +34,15 @@ class FlashPartsCPU(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, query, key, value, sinks, scale, parts: Parts):
-        out = query.new_zeros(*query.shape[:3], value.shape[-1])
-        lse = query.new_full(query.shape[:3], float("-inf"))
-        for rows, q0, q1, spans in parts:
-            pieces = [_flash(query[rows, :, q0:q1], key[rows, :, k0:k1], value[rows, :, k0:k1], 0.0, causal,
-                             scale=scale) for k0, k1, causal in spans]
-            if len(pieces) == 1:
-                out[rows, :, q0:q1], lse[rows, :, q0:q1] = pieces[0]
-                continue
-            lses = torch.stack([piece[1] for piece in pieces])
-            total = torch.logsumexp(lses, 0)
-            weights = (lses - total).exp_().unsqueeze(-1)
-            out[rows, :, q0:q1] = sum(w * piece[0] for w, piece in zip(weights, pieces, strict=True))
-            lse[rows, :, q0:q1] = total
-        w = torch.ones_like(lse) if sinks is None else torch.sigmoid(lse - sinks[:, None])
-        final = out * w.unsqueeze(-1)
+        final, lse, w = _parts_forward(query, key, value, sinks, scale, parts)
         ctx.save_for_backward(query, key, value, final, lse, w)
-        ctx.scale, ctx.parts, ctx.sinks = scale, parts, sinks is not None
+        ctx.scale, ctx.parts = scale, parts
         return final
 
     @staticmethod
     def backward(ctx, grad):
         query, key, value, final, lse, w = ctx.saved_tensors
-        grad_out = grad * w.unsqueeze(-1)
+        grad_out = grad if w is None else grad * w.unsqueeze(-1)
         dq, dk, dv = torch.zeros_like(query), torch.zeros_like(key), torch.zeros_like(value)
         for rows, q0, q1, spans in ctx.parts:
             queries = (rows, slice(None), slice(q0, q1))
@@ -68,8 +54,42 @@ class FlashPartsCPU(torch.autograd.Function):
                 dq[queries] += dq_part
                 dk[keys] += dk_part
                 dv[keys] += dv_part
-        dsinks = -((grad * final).sum(-1) * (1 - w)).sum((0, 2)) if ctx.sinks else None
+        dsinks = None if w is None else -((grad * final).sum(-1) * (1 - w)).sum((0, 2))
         return dq, dk, dv, dsinks, None, None
+
+
+def _keys(key, value, rows: slice, k0: int, k1: int):
+    if rows == slice(None) and (k0, k1) == (0, key.shape[2]):  # indexing costs more than a decode step's kernel
+        return key, value
+    return key[rows, :, k0:k1], value[rows, :, k0:k1]
+
+
+def _attend(query, key, value, rows: slice, q0: int, q1: int, spans, scale: float):
+    """One query segment over its key spans: ``(out, lse)``, the spans' kernel calls merged by lse."""
+    if rows != slice(None) or (q0, q1) != (0, query.shape[2]):
+        query = query[rows, :, q0:q1]
+    pieces = [_flash(query, *_keys(key, value, rows, k0, k1), 0.0, causal, scale=scale) for k0, k1, causal in spans]
+    if len(pieces) == 1:
+        return pieces[0]
+    lses = torch.stack([piece[1] for piece in pieces])
+    total = torch.logsumexp(lses, 0)
+    weights = (lses - total).exp_().unsqueeze(-1)
+    return sum(w * piece[0] for w, piece in zip(weights, pieces, strict=True)), total
+
+
+def _parts_forward(query, key, value, sinks, scale: float, parts: Parts):
+    """``(final, lse, w)``: the merged parts, sink-rescaled by ``w`` (None without sinks)."""
+    if len(parts) == 1 and parts[0][0] == slice(None) and parts[0][1:3] == (0, query.shape[2]):
+        out, lse = _attend(query, key, value, *parts[0], scale)  # every query in one segment: no scatter
+    else:
+        out = query.new_zeros(*query.shape[:3], value.shape[-1])
+        lse = query.new_full(query.shape[:3], float("-inf"))
+        for rows, q0, q1, spans in parts:
+            out[rows, :, q0:q1], lse[rows, :, q0:q1] = _attend(query, key, value, rows, q0, q1, spans, scale)
+    if sinks is None:
+        return out, lse, None
+    w = torch.sigmoid(lse - sinks[:, None])
+    return out.mul_(w.unsqueeze(-1)), lse, w  # out is this function's own (a kernel's or a merge's result)
 
 
 def flash_parts_supported(query, key, value, sinks) -> bool:
@@ -83,7 +103,9 @@ def flash_parts_supported(query, key, value, sinks) -> bool:
 def flash_parts(query, key, value, parts: Parts, scale: float, sinks=None) -> torch.Tensor:
     """Attention given as dense parts (:mod:`.blocks`: a mask's or a prefix tree's) on the CPU flash kernel, with
     an optional sink: :class:`FlashPartsCPU`."""
-    return FlashPartsCPU.apply(query, key, value, sinks, scale, parts)
+    if torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (query, key, value, sinks)):
+        return FlashPartsCPU.apply(query, key, value, sinks, scale, parts)
+    return _parts_forward(query, key, value, sinks, scale, parts)[0]  # decode and logprob passes: no autograd node
 
 
 def sdpa_causal(query, key, value, rows, scale) -> torch.Tensor:
