@@ -258,20 +258,22 @@ DENSE_PARTS = {
 
 @pytest.mark.parametrize("with_sinks", [True, False], ids=["sinks", "no-sinks"])
 @pytest.mark.parametrize("case", DENSE_PARTS)
-def test_dense_parts_on_the_cpu_flash_kernel_match_the_reference_with_every_gradient(case, with_sinks, monkeypatch):
-    """Prefill after a cache and decode (with a window, a single query) are dense parts: the CPU flash kernel, one
-    call per part, merged by lse; equal to the fp64 reference on every real query, and so are the gradients."""
-    from modeling_sinkmoe.sink_flex import attention
+def test_dense_parts_on_the_cpu_flash_kernel_match_the_reference_with_every_gradient(case, with_sinks):
+    """Prefill after a cache and decode (with a window, a single query) are dense parts (``blocks.mask_parts``): the
+    CPU flash kernel, one call per part, merged by lse; equal to the fp64 reference on every real query, and so are
+    the gradients. (Kernel level: the dispatcher sends batched decode to the blockwise kernel, see below.)"""
+    from modeling_sinkmoe.sink_flex import blocks, sdpa
 
     b, h, hkv, sq, skv, window, prefix, left = DENSE_PARTS[case]
     q, k, v, sinks = _inputs(b, h, hkv, sq, skv, seed=11)
     sinks = sinks if with_sinks else None
     mask, visible = _mask_for(b, sq, skv, window, prefix, _padding(b, skv, left))
-    monkeypatch.setattr(attention, "blockwise_attention", None)  # must not run
+    parts = blocks.mask_parts(mask)
+    assert parts is not None and len(parts) == (b if left else 1)  # one part per row when rows differ
     scale = 0.8 * D**-0.5
-    out, _ = sink_flex_attention_forward(_Module(h, hkv), q, k, v, mask, scaling=scale, s_aux=sinks)
-    rows = _valid_rows(visible).transpose(1, 2)
-    ref = reference_attention(q, k, v, visible, sinks, scale=scale).transpose(1, 2)
+    out = sdpa.flash_parts(q, k, v, parts, scale, sinks)
+    rows = _valid_rows(visible)
+    ref = reference_attention(q, k, v, visible, sinks, scale=scale)
     torch.testing.assert_close(out.double() * rows, ref * rows, atol=1e-5, rtol=0)
     grad = torch.randn(ref.shape, generator=torch.Generator().manual_seed(2), dtype=ref.dtype)
     params = [t for t in (q, k, v, sinks) if t is not None]
@@ -280,6 +282,21 @@ def test_dense_parts_on_the_cpu_flash_kernel_match_the_reference_with_every_grad
     for name, g_got, g_want in zip("qkvs", got, want, strict=False):
         assert g_want.abs().max() > 1e-3, name
         assert (g_got.double() - g_want).abs().max() <= 1e-5, (name, (g_got.double() - g_want).abs().max().item())
+    with torch.no_grad():  # the no-grad path (decode, logprob passes) is the same computation without autograd
+        torch.testing.assert_close(sdpa.flash_parts(q, k, v, parts, scale, sinks), out.detach(), atol=0, rtol=0)
+
+
+def test_masks_that_are_not_dense_parts():
+    """A band over many queries, an unrecognized mask function and a hole in the padding are not dense parts."""
+    from modeling_sinkmoe.sink_flex import blocks
+
+    assert blocks.mask_parts(_mask_for(1, 300, 300, 37, 0, None)[0]) is None
+    assert blocks.mask_parts(_mask_for(1, 3, 300, 37, 0, None)[0]) is None
+    holes = torch.ones(1, 300, dtype=torch.bool)
+    holes[0, 100] = False
+    assert blocks.mask_parts(SinkFlexMask(1, 300, 300, 0, 0, None, 0, holes, None)) is None
+    custom = SinkFlexMask(1, 300, 300, 0, 0, None, 0, None, lambda b, h, q, kv: kv <= q)
+    assert blocks.mask_parts(custom) is None
 
 
 # Plain causal masks (one row's real tokens contiguous, no window shorter than the row): (batch, heads, kv_heads,
@@ -316,23 +333,25 @@ def test_sinks_on_the_cpu_flash_kernel_match_the_reference_with_every_gradient(c
         assert (g_got.double() - g_want).abs().max() <= 1e-5, (name, (g_got.double() - g_want).abs().max().item())
 
 
-# name: (SinkFlexMask arguments beyond batch 2 / length 300: window, prefix, left padding, queries), sinks, dtype,
-# the kernel that runs on CPU with kernel choice "auto".
+# name: (SinkFlexMask arguments beyond length 300: window, prefix, left padding of row 1, queries, batch), sinks,
+# dtype, the kernel that runs on CPU with kernel choice "auto".
 KERNEL_CHOICE = {
-    "causal, sinks": ((None, 0, 0, 300), True, torch.float32, "flash parts"),
-    "causal, no sinks": ((None, 0, 0, 300), False, torch.float32, "sdpa"),
-    "left padding, sinks": ((None, 0, 9, 300), True, torch.float32, "flash parts"),
-    "window covering the row, sinks": ((300, 0, 0, 300), True, torch.float32, "flash parts"),
-    "sliding window, sinks": ((37, 0, 0, 300), True, torch.float32, "blockwise"),
-    "sliding window, no sinks": ((37, 0, 0, 300), False, torch.float32, "blockwise"),
-    "sliding window + visible prefix, sinks": ((37, 4, 0, 300), True, torch.float32, "blockwise"),
-    "decode (3 queries), sinks": ((None, 0, 0, 3), True, torch.float32, "flash parts"),
-    "decode (3 queries), no sinks": ((None, 0, 9, 3), False, torch.float32, "flash parts"),
-    "decode (1 query), sliding window + visible prefix, left padding, sinks": ((37, 4, 9, 1), True, torch.float32,
-                                                                               "flash parts"),
-    "decode (3 queries), sliding window, sinks": ((37, 0, 0, 3), True, torch.float32, "blockwise"),
-    "prefill after a cache (50 queries), left padding, sinks": ((None, 0, 9, 50), True, torch.float32, "flash parts"),
-    "causal, sinks, bf16": ((None, 0, 0, 300), True, torch.bfloat16, "blockwise"),
+    "causal, sinks": ((None, 0, 0, 300, 2), True, torch.float32, "flash parts"),
+    "causal, no sinks": ((None, 0, 0, 300, 2), False, torch.float32, "sdpa"),
+    "left padding, sinks": ((None, 0, 9, 300, 2), True, torch.float32, "flash parts"),
+    "window covering the row, sinks": ((300, 0, 0, 300, 2), True, torch.float32, "flash parts"),
+    "sliding window, sinks": ((37, 0, 0, 300, 2), True, torch.float32, "blockwise"),
+    "sliding window, no sinks": ((37, 0, 0, 300, 2), False, torch.float32, "blockwise"),
+    "sliding window + visible prefix, sinks": ((37, 4, 0, 300, 2), True, torch.float32, "blockwise"),
+    "prefill after a cache (50 queries), left padding, sinks": ((None, 0, 9, 50, 2), True, torch.float32,
+                                                                "flash parts"),
+    "decode (3 queries), batch 1, sinks": ((None, 0, 0, 3, 1), True, torch.float32, "flash parts"),
+    "decode (3 queries), batch 1, no sinks": ((None, 0, 0, 3, 1), False, torch.float32, "flash parts"),
+    "decode (1 query), batch 1, sliding window + visible prefix, sinks": ((37, 4, 0, 1, 1), True, torch.float32,
+                                                                          "flash parts"),
+    "decode (3 queries), batch 1, sliding window, sinks": ((37, 0, 0, 3, 1), True, torch.float32, "blockwise"),
+    "decode (1 query), batch 2, left padding, sinks": ((None, 0, 9, 1, 2), True, torch.float32, "blockwise"),
+    "causal, sinks, bf16": ((None, 0, 0, 300, 2), True, torch.bfloat16, "blockwise"),
 }
 
 
@@ -340,7 +359,7 @@ KERNEL_CHOICE = {
 def test_which_kernel_each_mask_kind_takes_on_cpu(kind, monkeypatch):
     from modeling_sinkmoe.sink_flex import attention
 
-    (window, prefix, left, queries), with_sinks, dtype, expected = KERNEL_CHOICE[kind]
+    (window, prefix, left, queries, batch), with_sinks, dtype, expected = KERNEL_CHOICE[kind]
     ran = []
 
     def spy(name, fn):
@@ -350,8 +369,8 @@ def test_which_kernel_each_mask_kind_takes_on_cpu(kind, monkeypatch):
     monkeypatch.setattr(attention, "flash_parts", spy("flash parts", attention.flash_parts))
     monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention",
                         spy("sdpa", torch.nn.functional.scaled_dot_product_attention))
-    q, k, v, sinks = _inputs(2, 4, 2, queries, 300, dtype=dtype)
-    mask, _ = _mask_for(2, queries, 300, window, prefix, _padding(2, 300, left))
+    q, k, v, sinks = _inputs(batch, 4, 2, queries, 300, dtype=dtype)
+    mask, _ = _mask_for(batch, queries, 300, window, prefix, _padding(batch, 300, left))
     with torch.no_grad() if queries <= 16 else torch.enable_grad():
         sink_flex_attention_forward(_Module(4, 2), q, k, v, mask, s_aux=sinks.to(dtype) if with_sinks else None)
     assert set(ran) == {expected}, ran

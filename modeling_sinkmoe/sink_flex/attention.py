@@ -165,6 +165,10 @@ def _dense_parts(mask, query, key):
     if isinstance(mask, PrefixTreeBlockMask):
         lengths_match = tuple(mask.seq_lengths) == (query.shape[2], key.shape[2]) == (key.shape[2],) * 2
         return mask.parts if lengths_match and query.shape[0] == 1 else None
+    if query.shape[0] > 1 and query.shape[2] <= DECODE_MAX_QUERIES:
+        # batched decode: one blockwise matmul over the stacked rows beat a flash call per row (rollout benchmark,
+        # 12.3-13.0 s against 13.3-13.6 s) and the one-call flash at 4K-8K cached keys (attention_speed --batch 8)
+        return None
     if isinstance(mask, SinkFlexMask) and (mask.q_len, mask.kv_len) == (query.shape[2], key.shape[2]):
         return mask_parts(mask)
     return None
