@@ -2,10 +2,13 @@
 
     python benchmarks/attention_speed.py --lengths 1024 2048 4096 8192 --heads 8 --kv-heads 2 --head-dim 32
     python benchmarks/attention_speed.py --decode --lengths 1024 8192 --heads 9 --kv-heads 3 --head-dim 64
+    python benchmarks/attention_speed.py --tree --lengths 2048 8192
 
 One forward + backward of the attention function alone (q/k/v require grad, the loss is sum(out^2)) per point, best
 of `--repeats`, fp32; with `--decode`, one decode step instead (one query over the cached keys, no grad, the mean of
-50 steps). SDPA has no sink term, so its time is the floor a sink kernel is measured against: the table's
+50 steps); with `--tree`, fwd+bwd of one packed GRPO row instead: two episodes of each length sharing their first
+quarter, laid out as a prefix tree (the shared tokens once), with the kernel sink_flex picks (the CPU flash kernel
+per tree part) and with the blockwise kernel forced; SDPA runs each episode alone. SDPA has no sink term, so its time is the floor a sink kernel is measured against: the table's
 ratio is sink_flex-with-sinks time over SDPA time. Sliding layers (`--window`) have no fused SDPA path (a dense mask
 would be S x S), so only full causal attention is timed here. Not a test: run it on an otherwise idle machine.
 """
@@ -48,6 +51,42 @@ def point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: int, s
     times = {"sdpa": _time(sdpa, repeats), "sink_flex_no_sinks": _time(lambda: ours(None), repeats),
              "sink_flex_sinks": _time(lambda: ours(sinks), repeats)}
     return _row(length, times)
+
+
+def tree_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: int, seed: int = 0) -> dict:
+    """fwd+bwd of a prefix-tree row (a quarter-length shared prompt, two 3/4-length branches): sink_flex with and
+    without sinks (kernel choice auto), with sinks on the blockwise kernel, and SDPA over each episode alone."""
+    import os
+
+    from modeling_sinkmoe import sink_flex
+
+    shared, branch = length // 4, length - length // 4
+    total = shared + 2 * branch
+    reach = torch.tensor([total] * shared + [shared + branch] * branch + [total] * branch)
+    position = torch.cat([torch.arange(shared), torch.arange(shared, length), torch.arange(shared, length)])
+    mask = sink_flex.prefix_tree_block_mask(position, reach, None, 0)
+    g = torch.Generator().manual_seed(seed)
+    q, k, v = (torch.randn(1, h, total, head_dim, generator=g).requires_grad_() for h in (heads, kv_heads, kv_heads))
+    sinks = torch.randn(heads, generator=g).requires_grad_()
+    scale = head_dim**-0.5
+
+    def ours(s_aux, kernel="auto"):
+        previous, os.environ[sink_flex.KERNEL_ENV] = os.environ.get(sink_flex.KERNEL_ENV), kernel
+        try:
+            out, _ = sink_flex.sink_flex_attention_forward(torch.nn.Module(), q, k, v, mask, scaling=scale, s_aux=s_aux)
+        finally:
+            os.environ.pop(sink_flex.KERNEL_ENV) if previous is None else os.environ.update({sink_flex.KERNEL_ENV: previous})
+        out.square().sum().backward()
+
+    def sdpa():
+        for rows in (torch.arange(length), torch.cat([torch.arange(shared), torch.arange(shared + branch, total)])):
+            F.scaled_dot_product_attention(q[:, :, rows], k[:, :, rows], v[:, :, rows], is_causal=True, scale=scale,
+                                           enable_gqa=heads != kv_heads).square().sum().backward()
+
+    times = {"sdpa": _time(sdpa, repeats), "sink_flex_no_sinks": _time(lambda: ours(None), repeats),
+             "sink_flex_sinks": _time(lambda: ours(sinks), repeats),
+             "blockwise_sinks": _time(lambda: ours(sinks, "blockwise"), repeats)}
+    return _row(length, times, row_tokens=total)
 
 
 def _row(length: int, times: dict[str, float], unit: float = 1.0, **extra) -> dict:
@@ -100,6 +139,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--decode", action="store_true", help="time decode steps (one query, no grad) instead")
     parser.add_argument("--batch", type=int, default=1, help="with --decode: sequences decoded together")
+    parser.add_argument("--tree", action="store_true",
+                        help="time a packed prefix-tree row of two episodes of each length (fwd+bwd) instead")
     parser.add_argument("--shared-mask", action="store_true",
                         help="with --decode: build the mask once, as a model's layers after the first share it")
     args = parser.parse_args(argv)
@@ -111,6 +152,19 @@ def main(argv: list[str] | None = None) -> list[dict]:
                              shared_mask=args.shared_mask) for n in args.lengths]
         print(f"{shape}, batch {args.batch}, fp32, {torch.get_num_threads()} threads; one decode step, ms "
               f"(best of {args.repeats}; mask {'built once' if args.shared_mask else 'built every call'})")
+    elif args.tree:
+        rows = [tree_point(n, args.heads, args.kv_heads, args.head_dim, args.repeats) for n in args.lengths]
+        print(f"{shape}, fp32, {torch.get_num_threads()} threads; fwd+bwd seconds (best of {args.repeats}); two "
+              "episodes of each length sharing a quarter: sink_flex on the packed prefix-tree row, SDPA per episode")
+        print("| episode tokens (row) | sdpa per episode (no sinks) | sink_flex, no sinks | sink_flex, sinks | "
+              "blockwise, sinks | sinks / sdpa | blockwise / sink_flex |")
+        print("|---|---:|---:|---:|---:|---:|---:|")
+        for r in rows:
+            print(f"| {r['length']} ({r['row_tokens']}) | {r['sdpa']:.3f} | {r['sink_flex_no_sinks']:.3f} | "
+                  f"{r['sink_flex_sinks']:.3f} | {r['blockwise_sinks']:.3f} | {r['sinks_over_sdpa']:.2f}x | "
+                  f"{r['blockwise_sinks'] / r['sink_flex_sinks']:.2f}x |")
+        print(json.dumps(rows))
+        return rows
     else:
         rows = [point(n, args.heads, args.kv_heads, args.head_dim, args.repeats) for n in args.lengths]
         print(f"{shape}, fp32, {torch.get_num_threads()} threads; fwd+bwd seconds (best of {args.repeats})")

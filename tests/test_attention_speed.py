@@ -69,3 +69,26 @@ def test_a_shared_decode_mask_is_built_once_and_reused(monkeypatch):
     (row,) = attention_speed.main(["--decode", "--shared-mask", "--lengths", "40", "--heads", "4", "--kv-heads", "2",
                                    "--head-dim", "8", "--repeats", "1"])
     assert len({id(m) for m in masks}) == 1 and isinstance(masks[0], sink_flex.SinkFlexMask) and row["shared_mask"]
+
+
+def test_tree_mode_times_a_packed_row_on_both_kernels(capsys, monkeypatch):
+    """`--tree`: sink_flex sees one prefix-tree row (shared quarter once, two branches) with the kernel it picks and
+    with the blockwise kernel forced; SDPA sees each episode alone."""
+    from modeling_sinkmoe import sink_flex
+
+    calls, real = [], sink_flex.sink_flex_attention_forward
+
+    def spy(module, q, k, v, mask, s_aux=None, **kwargs):
+        import os
+
+        calls.append((q.shape[2], type(mask).__name__, s_aux is not None, os.environ.get(sink_flex.KERNEL_ENV)))
+        return real(module, q, k, v, mask, s_aux=s_aux, **kwargs)
+
+    monkeypatch.setattr(sink_flex, "sink_flex_attention_forward", spy)
+    (row,) = attention_speed.main(["--tree", "--lengths", "64", "--heads", "4", "--kv-heads", "2", "--head-dim", "8",
+                                   "--repeats", "1"])
+    assert row["row_tokens"] == 16 + 2 * 48
+    assert calls == [(112, "PrefixTreeBlockMask", False, "auto"), (112, "PrefixTreeBlockMask", True, "auto"),
+                     (112, "PrefixTreeBlockMask", True, "blockwise")]
+    assert all(row[k] > 0 for k in ("sdpa", "sink_flex_sinks", "blockwise_sinks"))
+    assert f"| 64 (112) | {row['sdpa']:.3f} |" in capsys.readouterr().out
