@@ -147,6 +147,15 @@ class MultiTurnGRPOConfig(GRPOConfig):
             "otherwise the update stays padded, with one log line."
         },
     )
+    checkpoint_keeps_attention: bool = field(
+        default=True,
+        metadata={
+            "help": "With activation checkpointing (non-reentrant): sink_flex attention keeps each layer's output and "
+            "lse from the forward for the backward instead of computing them again in the recompute (exact; costs "
+            "them per layer, linear in the tokens; modeling_sinkmoe/sink_flex/checkpointing.py). Other attention "
+            "implementations are unaffected."
+        },
+    )
     share_prefixes: bool = field(
         default=True,
         metadata={

@@ -24,6 +24,7 @@ from datasets import Dataset, IterableDataset
 from transformers import PrinterCallback, ProgressCallback
 from trl import GRPOTrainer
 
+from modeling_sinkmoe.sink_flex import keep_attention
 from trainer import adapter
 from trainer.cached_generate import CachedGenerate
 from trainer.config import MultiTurnGRPOConfig
@@ -76,6 +77,18 @@ class _StepPrinter(PrinterCallback):
             print(line, flush=True)
 
 
+def _keep_attention_in_checkpoints(args) -> None:
+    """Add sink_flex's `keep_attention` context to the checkpoint kwargs transformers and TRL enable checkpointing
+    with (after TRL's own adjustments, before `train()` enables it); torch takes a `context_fn` only without
+    reentrancy, which TRL forces for PEFT under ZeRO-3."""
+    kwargs = dict(args.activation_checkpointing_kwargs or {})
+    if kwargs.get("use_reentrant", False):
+        return
+    kwargs.setdefault("use_reentrant", False)
+    kwargs.setdefault("context_fn", keep_attention)
+    args.activation_checkpointing_kwargs = args.gradient_checkpointing_kwargs = kwargs
+
+
 class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
     """GRPO over environment episodes. Each dataset row is one task; each group of G rollouts shares one task.
 
@@ -124,6 +137,8 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
             super().__init__(model, reward_funcs=[env_reward], args=args, train_dataset=train_dataset,
                              eval_dataset=eval_dataset, processing_class=processing_class, callbacks=callbacks,
                              optimizers=optimizers, peft_config=peft_config, rollout_func=self._rollout)
+        if args.activation_checkpointing and args.checkpoint_keeps_attention:
+            _keep_attention_in_checkpoints(args)
         if os.environ.get("ACCELERATE_USE_FSDP", "").lower() in ("1", "true") and not self.is_fsdp_enabled:
             # accelerate keeps its FSDP plugin only for GPU-type launches; on CPU the processes run plain DDP.
             warnings.warn("an FSDP launch runs as DDP here (accelerate: MULTI_CPU): parameters are replicated, "

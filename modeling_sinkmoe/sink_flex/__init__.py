@@ -3,7 +3,8 @@ memory. Importing it registers ``attn_implementation="sink_flex"`` (attention fu
 
 Layers, each importing only the ones below it: :mod:`.attention` (the dispatcher: transformers' signatures, kernel
 choice, the sink rescale) -> the kernels :mod:`.sdpa` (fused SDPA / CPU flash), :mod:`.blockwise` (CPU and decode)
-and :mod:`.flex_cuda` (the compiled FlexAttention region) -> :mod:`.blocks` (block structure and the tables it is
+and :mod:`.flex_cuda` (the compiled FlexAttention region) -> :mod:`.checkpointing` (results kept across activation
+checkpointing's recompute) and :mod:`.blocks` (block structure and the tables it is
 emitted as) -> :mod:`.masks` (every mask_mod, and :class:`SinkFlexMask`).
 
 The names below are the public surface; the modules' own ``__all__`` list what a kernel-level caller may use.
@@ -20,6 +21,7 @@ from .attention import (
 )
 from .blocks import prefix_tree_block_mask
 from .blockwise import blockwise_attention
+from .checkpointing import keep_attention
 from .flex_cuda import FlexNotCompiledError
 from .masks import SinkFlexMask, VisiblePrefix, real_spans, visible_prefix_length
 
@@ -30,6 +32,7 @@ __all__ = [
     "SinkFlexMask",
     "VisiblePrefix",
     "blockwise_attention",
+    "keep_attention",
     "prefix_tree_block_mask",
     "real_spans",
     "select_kernel",

@@ -19,6 +19,7 @@ import torch
 from torch.nn.attention.flex_attention import BlockMask
 
 from . import blocks
+from .checkpointing import kept_or_computed
 from .masks import SinkFlexMask
 
 __all__ = ["KV_BLOCK", "KV_CHUNK", "Q_BLOCK", "blockwise_attention"]
@@ -148,7 +149,7 @@ def _backward(q, k, v, out, lse, dout, dlse, tiles: _Tiles, groups: int):
 class _BlockwiseAttention(torch.autograd.Function):
     @staticmethod
     def forward(ctx, q, k, v, tiles, groups):
-        out, lse = _forward(q, k, v, tiles, groups)
+        out, lse = kept_or_computed(lambda: _forward(q, k, v, tiles, groups))
         ctx.save_for_backward(q, k, v, out, lse)
         ctx.tiles, ctx.groups = tiles, groups
         return out, lse

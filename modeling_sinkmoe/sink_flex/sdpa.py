@@ -11,6 +11,7 @@ from __future__ import annotations
 import torch
 
 from .blocks import Parts
+from .checkpointing import kept_or_computed
 
 __all__ = ["FlashPartsCPU", "flash_parts", "flash_parts_supported", "sdpa_causal"]
 
@@ -34,7 +35,7 @@ class FlashPartsCPU(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, query, key, value, sinks, scale, parts: Parts):
-        final, lse, w = _parts_forward(query, key, value, sinks, scale, parts)
+        final, lse, w = kept_or_computed(lambda: _parts_forward(query, key, value, sinks, scale, parts))
         ctx.save_for_backward(query, key, value, final, lse, w)
         ctx.scale, ctx.parts = scale, parts
         return final
