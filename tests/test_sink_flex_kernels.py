@@ -63,6 +63,17 @@ def _valid_rows(visible):
     return visible.any(-1, keepdim=True)
 
 
+def _assert_gradients_match(out, ref, params, seed, rows=1.0, nonzero=False):
+    """Gradients of ``sum(out * grad * rows)`` w.r.t. ``params`` (q, k, v[, sinks]) match the reference's within
+    1e-5, for one random ``grad``; ``nonzero``: each reference gradient is large enough that a wrong one shows."""
+    grad = torch.randn(ref.shape, generator=torch.Generator().manual_seed(seed), dtype=ref.dtype)
+    want = torch.autograd.grad((ref * grad * rows).sum(), params)
+    got = torch.autograd.grad((out * grad * rows).sum(), params)
+    for name, g_got, g_want in zip("qkvs", got, want, strict=False):
+        assert not nonzero or g_want.abs().max() > 1e-3, name
+        assert (g_got.double() - g_want).abs().max() <= 1e-5, (name, (g_got.double() - g_want).abs().max().item())
+
+
 @pytest.mark.parametrize("small_blocks", [False, True], ids=["default-blocks", "small-blocks"])
 @pytest.mark.parametrize("with_sinks", [True, False], ids=["sinks", "no-sinks"])
 @pytest.mark.parametrize("case", CASES, ids=[f"case{i}" for i in range(len(CASES))])
@@ -80,13 +91,7 @@ def test_blockwise_matches_reference_fp32(case, with_sinks, small_blocks, monkey
     ref = reference_attention(q, k, v, visible, sinks)
     rows = _valid_rows(visible)
     torch.testing.assert_close(out.double() * rows, ref * rows, atol=1e-5, rtol=0)
-
-    grad = torch.randn(ref.shape, generator=torch.Generator().manual_seed(1), dtype=ref.dtype)
-    params = [t for t in (q, k, v, sinks) if t is not None]
-    want = torch.autograd.grad((ref * grad * rows).sum(), params)
-    got = torch.autograd.grad((out * grad * rows).sum(), params)
-    for name, g_got, g_want in zip("qkvs", got, want, strict=False):
-        assert (g_got.double() - g_want).abs().max() <= 1e-5, (name, (g_got.double() - g_want).abs().max().item())
+    _assert_gradients_match(out, ref, [t for t in (q, k, v, sinks) if t is not None], 1, rows)
 
 
 def _flex_cpu(q, k, v, mask, sinks, dtype=None):
@@ -275,13 +280,7 @@ def test_dense_parts_on_the_cpu_flash_kernel_match_the_reference_with_every_grad
     rows = _valid_rows(visible)
     ref = reference_attention(q, k, v, visible, sinks, scale=scale)
     torch.testing.assert_close(out.double() * rows, ref * rows, atol=1e-5, rtol=0)
-    grad = torch.randn(ref.shape, generator=torch.Generator().manual_seed(2), dtype=ref.dtype)
-    params = [t for t in (q, k, v, sinks) if t is not None]
-    want = torch.autograd.grad((ref * grad * rows).sum(), params)
-    got = torch.autograd.grad((out * grad * rows).sum(), params)
-    for name, g_got, g_want in zip("qkvs", got, want, strict=False):
-        assert g_want.abs().max() > 1e-3, name
-        assert (g_got.double() - g_want).abs().max() <= 1e-5, (name, (g_got.double() - g_want).abs().max().item())
+    _assert_gradients_match(out, ref, [t for t in (q, k, v, sinks) if t is not None], 2, rows, nonzero=True)
     with torch.no_grad():  # the no-grad path (decode, logprob passes) is the same computation without autograd
         torch.testing.assert_close(sdpa.flash_parts(q, k, v, parts, scale, sinks), out.detach(), atol=0, rtol=0)
 
@@ -325,12 +324,7 @@ def test_sinks_on_the_cpu_flash_kernel_match_the_reference_with_every_gradient(c
     if left:  # queries on padding are not attended from; their output is not used
         rows = rows & _padding(b, s, left)[:, :, None, None]
     torch.testing.assert_close(out.double() * rows, ref * rows, atol=1e-5, rtol=0)
-    grad = torch.randn(ref.shape, generator=torch.Generator().manual_seed(2), dtype=ref.dtype)
-    want = torch.autograd.grad((ref * grad * rows).sum(), (q, k, v, sinks))
-    got = torch.autograd.grad((out * grad * rows).sum(), (q, k, v, sinks))
-    for name, g_got, g_want in zip("qkvs", got, want, strict=True):
-        assert g_want.abs().max() > 1e-3, name  # a gradient that could be wrong
-        assert (g_got.double() - g_want).abs().max() <= 1e-5, (name, (g_got.double() - g_want).abs().max().item())
+    _assert_gradients_match(out, ref, (q, k, v, sinks), 2, rows, nonzero=True)
 
 
 # name: (SinkFlexMask arguments beyond length 300: window, prefix, left padding of row 1, queries, batch), sinks,
@@ -422,13 +416,7 @@ def test_prefix_tree_on_the_cpu_flash_kernel_matches_the_reference_with_every_gr
     visible = reference_tree_visible(length, position, paths)[None, None]
     ref = reference_attention(q, k, v, visible, sinks, scale=scale).transpose(1, 2)
     torch.testing.assert_close(out.double(), ref, atol=1e-5, rtol=0)
-    grad = torch.randn(ref.shape, generator=torch.Generator().manual_seed(4), dtype=ref.dtype)
-    params = [t for t in (q, k, v, sinks) if t is not None]
-    want = torch.autograd.grad((ref * grad).sum(), params)
-    got = torch.autograd.grad((out * grad).sum(), params)
-    for name, g_got, g_want in zip("qkvs", got, want, strict=False):
-        assert g_want.abs().max() > 1e-3, name
-        assert (g_got.double() - g_want).abs().max() <= 1e-5, (name, (g_got.double() - g_want).abs().max().item())
+    _assert_gradients_match(out, ref, [t for t in (q, k, v, sinks) if t is not None], 4, nonzero=True)
 
 
 # name: (window, prefix), sinks, dtype, the kernel a packed prefix-tree row takes on CPU with kernel choice "auto"
