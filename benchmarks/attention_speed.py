@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from types import SimpleNamespace
 
 import torch
 import torch.nn.functional as F
@@ -56,7 +57,6 @@ def point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: int, s
 def tree_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: int, seed: int = 0) -> dict:
     """fwd+bwd of a prefix-tree row (a quarter-length shared prompt, two 3/4-length branches): sink_flex with and
     without sinks (kernel choice auto), with sinks on the blockwise kernel, and SDPA over each episode alone."""
-    import os
 
     from modeling_sinkmoe import sink_flex
 
@@ -71,11 +71,9 @@ def tree_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: i
     scale = head_dim**-0.5
 
     def ours(s_aux, kernel="auto"):
-        previous, os.environ[sink_flex.KERNEL_ENV] = os.environ.get(sink_flex.KERNEL_ENV), kernel
-        try:
-            out, _ = sink_flex.sink_flex_attention_forward(torch.nn.Module(), q, k, v, mask, scaling=scale, s_aux=s_aux)
-        finally:
-            os.environ.pop(sink_flex.KERNEL_ENV) if previous is None else os.environ.update({sink_flex.KERNEL_ENV: previous})
+        layer = torch.nn.Module()
+        layer.config = SimpleNamespace(sink_flex_kernel=kernel)  # the kernel choice a model's config can carry
+        out, _ = sink_flex.sink_flex_attention_forward(layer, q, k, v, mask, scaling=scale, s_aux=s_aux)
         out.square().sum().backward()
 
     def sdpa():

@@ -79,9 +79,7 @@ def test_tree_mode_times_a_packed_row_on_both_kernels(capsys, monkeypatch):
     calls, real = [], sink_flex.sink_flex_attention_forward
 
     def spy(module, q, k, v, mask, s_aux=None, **kwargs):
-        import os
-
-        calls.append((q.shape[2], type(mask).__name__, s_aux is not None, os.environ.get(sink_flex.KERNEL_ENV)))
+        calls.append((q.shape[2], type(mask).__name__, s_aux is not None, module.config.sink_flex_kernel))
         return real(module, q, k, v, mask, s_aux=s_aux, **kwargs)
 
     monkeypatch.setattr(sink_flex, "sink_flex_attention_forward", spy)

@@ -39,7 +39,6 @@ from .masks import (
     is_standard_mask_function,
     left_padded_prefix_start,
     offset_mask,
-    real_spans,
     visible_prefix_length,
 )
 from .sdpa import flash_parts, flash_parts_supported, sdpa_causal
@@ -138,28 +137,6 @@ def to_mask(attention_mask, module, query, key, sliding_window=None) -> SinkFlex
     )
 
 
-def _plain_causal_rows(mask, query, key) -> list[tuple[int, int]] | None:
-    """Each row's ``[start, end)`` of real tokens when the mask is plain causal attention over them, else None.
-
-    Plain causal: a square, unshifted, analytic SinkFlexMask whose window (if any) covers every key, and whose padding
-    leaves each row's real tokens contiguous (left or right padding, as batched training and prefill have). Queries
-    outside ``[start, end)`` are padding; they get zeros.
-    """
-    if not isinstance(mask, SinkFlexMask) or mask.extra is not None or mask.q_offset or mask.kv_offset:
-        return None
-    q_len, kv_len = query.shape[2], key.shape[2]
-    if q_len != kv_len or mask.q_len != q_len or mask.kv_len != kv_len or q_len <= DECODE_MAX_QUERIES:
-        return None
-    if mask.window is not None and mask.window < kv_len:
-        return None
-    if mask.padding is None:
-        return [(0, kv_len)] * query.shape[0]
-    if "causal_rows" not in mask.cache:  # one host sync per mask (not per layer)
-        spans = real_spans(mask.padding)
-        mask.cache["causal_rows"] = None if spans is None else [(s, s + n) for s, n in zip(*spans, strict=True)]
-    return mask.cache["causal_rows"]
-
-
 def _dense_parts(mask, query, key):
     """The mask as dense parts (:mod:`.blocks`) when it is one, for these queries and keys, else None."""
     if isinstance(mask, PrefixTreeBlockMask):
@@ -172,6 +149,13 @@ def _dense_parts(mask, query, key):
     if isinstance(mask, SinkFlexMask) and (mask.q_len, mask.kv_len) == (query.shape[2], key.shape[2]):
         return mask_parts(mask)
     return None
+
+
+def _plain_causal(parts, query) -> bool:
+    """Each part is a row's real tokens, causally (training and prefill from the start): what SDPA's ``is_causal``
+    computes, without a decode step's few queries."""
+    return query.shape[2] > DECODE_MAX_QUERIES and all(
+        len(spans) == 1 and spans[0][:2] == (q0, q1) for _, q0, q1, spans in parts)
 
 
 def sink_flex_attention_forward(
@@ -208,11 +192,10 @@ def sink_flex_attention_forward(
     kernel = select_kernel(choice, query, needs_grad)
 
     # a forced kernel runs as forced
-    auto = choice == "auto"
-    if auto and s_aux is None and (rows := _plain_causal_rows(mask, query, key)) is not None:
-        return sdpa_causal(query, key, value, rows, scale).transpose(1, 2).contiguous(), None
-    if auto and flash_parts_supported(query, key, value, s_aux) and (
-            parts := _dense_parts(mask, query, key)) is not None:
+    parts = _dense_parts(mask, query, key) if choice == "auto" else None
+    if parts is not None and s_aux is None and _plain_causal(parts, query):
+        return sdpa_causal(query, key, value, parts, scale).transpose(1, 2).contiguous(), None
+    if parts is not None and flash_parts_supported(query, key, value, s_aux):
         return flash_parts(query, key, value, parts, scale, s_aux).transpose(1, 2).contiguous(), None
     if kernel == "flex" and not isinstance(mask, torch.Tensor):
         out = _flex(query, key, value, mask, scale, s_aux)

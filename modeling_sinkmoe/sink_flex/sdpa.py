@@ -78,10 +78,15 @@ def _attend(query, key, value, rows: slice, q0: int, q1: int, spans, scale: floa
     return sum(w * piece[0] for w, piece in zip(weights, pieces, strict=True)), total
 
 
+def _one_segment(parts: Parts, query) -> bool:
+    """Every query of every row in one segment: its result is the output itself, no scatter into zeros."""
+    return len(parts) == 1 and parts[0][0] == slice(None) and parts[0][1:3] == (0, query.shape[2])
+
+
 def _parts_forward(query, key, value, sinks, scale: float, parts: Parts):
     """``(final, lse, w)``: the merged parts, sink-rescaled by ``w`` (None without sinks)."""
-    if len(parts) == 1 and parts[0][0] == slice(None) and parts[0][1:3] == (0, query.shape[2]):
-        out, lse = _attend(query, key, value, *parts[0], scale)  # every query in one segment: no scatter
+    if _one_segment(parts, query):
+        out, lse = _attend(query, key, value, *parts[0], scale)
     else:
         out = query.new_zeros(*query.shape[:3], value.shape[-1])
         lse = query.new_full(query.shape[:3], float("-inf"))
@@ -109,9 +114,9 @@ def flash_parts(query, key, value, parts: Parts, scale: float, sinks=None) -> to
     return _parts_forward(query, key, value, sinks, scale, parts)[0]  # decode and logprob passes: no autograd node
 
 
-def sdpa_causal(query, key, value, rows, scale) -> torch.Tensor:
-    """Plain causal without sinks: PyTorch's fused SDPA (flash on CPU and CUDA; memory linear in S), per row's real
-    span.
+def sdpa_causal(query, key, value, parts: Parts, scale: float) -> torch.Tensor:
+    """Plain causal without sinks: PyTorch's fused SDPA (flash on CPU and CUDA; memory linear in S) over each row's
+    real tokens, ``parts`` as :func:`.blocks.mask_parts` gives them (one causal span per row).
 
     Exact, and the same kernel transformers' ``sdpa`` backend runs for unpadded batches; padded batches run one
     call per row over its real tokens instead of materializing a [B, 1, S, S] mask.
@@ -121,11 +126,9 @@ def sdpa_causal(query, key, value, rows, scale) -> torch.Tensor:
     def attend(q, k, v):
         return torch.nn.functional.scaled_dot_product_attention(q, k, v, is_causal=True, scale=scale, enable_gqa=gqa)
 
-    if all(r == (0, key.shape[2]) for r in rows):
+    if _one_segment(parts, query):
         return attend(query, key, value)
     out = query.new_zeros(*query.shape[:3], value.shape[-1])
-    for b, (start, end) in enumerate(rows):
-        if end > start:
-            span = slice(start, end)
-            out[b, :, span] = attend(query[b : b + 1, :, span], key[b : b + 1, :, span], value[b : b + 1, :, span])[0]
+    for rows, q0, q1, _ in parts:
+        out[rows, :, q0:q1] = attend(query[rows, :, q0:q1], key[rows, :, q0:q1], value[rows, :, q0:q1])
     return out
