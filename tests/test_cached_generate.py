@@ -40,9 +40,19 @@ def test_greedy_tokens_equal_generation_from_scratch(arch, attn, tiny_checkpoint
     torch.manual_seed(0)
     reset = torch.randint(5, 900, (200,)).tolist()  # longer than the sliding window (64) of the tiny models
     prompts = [reset, reset, reset[:-3] + [7, 8, 9]]  # a group of two sharing its reset prompt, and a third episode
+    from modeling_sinkmoe.sink_flex import attention
+
+    shared_reads, real = [], attention.flash_shared_prefix
     for turn in range(3):
-        got, _ = generate(prompts)
+        with mock.patch.object(attention, "flash_shared_prefix",
+                               lambda *a: shared_reads.append(a[4].groups[0][0].tolist()) or real(*a)):
+            got, _ = generate(prompts)
         assert got == [reference(model, config, p) for p in prompts], (arch, attn, turn)
+        # sink_flex decodes the group's rows reading their shared reset prompt once, on every turn (the episodes'
+        # caches stay copies of it); other attention implementations never see the layout
+        assert shared_reads == ([[0, 1]] * len(shared_reads) if attn == "sink_flex" else []), (attn, turn)
+        assert bool(shared_reads) == (attn == "sink_flex")
+        shared_reads.clear()
         observations = [torch.randint(5, 900, (20 + 5 * i,)).tolist() for i in range(3)]
         prompts = [p + r + o for p, r, o in zip(prompts, got, observations, strict=True)]
 

@@ -14,7 +14,8 @@ SCRIPTS = ("recipes", "benchmarks")  # folders of scripts that import each other
 FLOORS = {"benchmarks": 3, "recipes": 2, "trainer": 1, "modeling_sinkmoe": 0, "envs": 0}
 BACKEND = "modeling_sinkmoe.sink_flex"
 # Inside the backend: dispatcher -> kernels -> block arithmetic -> masks.
-BACKEND_LAYERS = {"attention": 3, "sdpa": 2, "blockwise": 2, "flex_cuda": 2, "blocks": 1, "checkpointing": 1, "masks": 0}
+BACKEND_LAYERS = {"attention": 3, "sdpa": 2, "blockwise": 2, "flex_cuda": 2, "blocks": 1, "checkpointing": 1,
+                  "shared": 1, "masks": 0}
 
 
 def _modules() -> dict[str, Path]:

@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))  # what the benchmark puts there itself
 
 import recipe_utils as ru  # noqa: E402
 import rollout_benchmark as rb  # noqa: E402

@@ -285,6 +285,28 @@ def test_dense_parts_on_the_cpu_flash_kernel_match_the_reference_with_every_grad
         torch.testing.assert_close(sdpa.flash_parts(q, k, v, parts, scale, sinks), out.detach(), atol=0, rtol=0)
 
 
+@pytest.mark.parametrize("with_sinks", [True, False], ids=["sinks", "no-sinks"])
+def test_batched_decode_of_a_sliding_layer_is_one_flash_call_over_the_shared_window(with_sinks, monkeypatch):
+    """Left-padded rows whose windows hold no padding see the same last keys: one flash call for all of them, equal
+    to the fp64 reference."""
+    from modeling_sinkmoe.sink_flex import attention
+
+    b, h, hkv, skv, window = 3, 4, 2, 300, 37
+    q, k, v, sinks = _inputs(b, h, hkv, 1, skv, seed=13)
+    sinks = sinks if with_sinks else None
+    padding = torch.ones(b, skv, dtype=torch.bool)
+    padding[1, :40], padding[2, :250] = False, False
+    mask, visible = _mask_for(b, 1, skv, window, 0, padding)
+    calls, real = [], attention.flash_parts
+    monkeypatch.setattr(attention, "blockwise_attention", None)  # must not run
+    monkeypatch.setattr(attention, "flash_parts", lambda *a: calls.append(a[3]) or real(*a))
+    with torch.no_grad():
+        out, _ = sink_flex_attention_forward(_Module(h, hkv), q, k, v, mask, scaling=0.3, s_aux=sinks)
+    assert calls == [[(slice(None), 0, 1, [(skv - window, skv, False)])]]
+    ref = reference_attention(q, k, v, visible, sinks, scale=0.3).transpose(1, 2)
+    torch.testing.assert_close(out.double(), ref, atol=1e-5, rtol=0)
+
+
 def test_masks_that_are_not_dense_parts():
     """A band over many queries, an unrecognized mask function and a hole in the padding are not dense parts."""
     from modeling_sinkmoe.sink_flex import blocks
@@ -345,6 +367,10 @@ KERNEL_CHOICE = {
                                                                           "flash parts"),
     "decode (3 queries), batch 1, sliding window, sinks": ((37, 0, 0, 3, 1), True, torch.float32, "blockwise"),
     "decode (1 query), batch 2, left padding, sinks": ((None, 0, 9, 1, 2), True, torch.float32, "blockwise"),
+    "decode (1 query), batch 2, sliding window past the padding, sinks": ((37, 0, 9, 1, 2), True, torch.float32,
+                                                                          "flash parts"),
+    "decode (1 query), batch 2, sliding window into the padding, sinks": ((37, 0, 280, 1, 2), True, torch.float32,
+                                                                          "blockwise"),
     "causal, sinks, bf16": ((None, 0, 0, 300, 2), True, torch.bfloat16, "blockwise"),
 }
 

@@ -24,10 +24,14 @@ from __future__ import annotations
 import copy
 import functools
 import inspect
+import itertools
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from transformers.cache_utils import DynamicCache, DynamicLayer
+
+from modeling_sinkmoe.sink_flex import SharedPrefix, shared_prefix
 
 KV = list[tuple[torch.Tensor, torch.Tensor]]  # per layer: keys and values `[1, heads, tokens, head_dim]`
 
@@ -36,6 +40,8 @@ KV = list[tuple[torch.Tensor, torch.Tensor]]  # per layer: keys and values `[1, 
 class _Entry:
     ids: list[int]  # the tokens the cache holds, in order
     kv: KV
+    # (snapshot id, n): the first n cached keys and values are copies of that shared snapshot's, bit for bit
+    source: tuple[int, int] | None = None
 
 
 class _GrowingLayer(DynamicLayer):
@@ -105,6 +111,7 @@ class CachedGenerate:
         self.entries: list[_Entry] = []
         self.processed_tokens = 0  # real tokens the model read (prefill + decode), for benchmarks and tests
         self.calls = 0
+        self._snapshot_ids = itertools.count()
 
     def reset(self) -> None:
         """Forget every cache (the weights changed, or a new batch of episodes starts)."""
@@ -119,14 +126,15 @@ class CachedGenerate:
             raise ValueError("CachedGenerate got an empty prompt")
         with self.model_context() as model, torch.no_grad():
             shared = self._shared_snapshots(model, prompts)
-            kvs = [self._prefill(model, p, self._longest_prefix(p, shared) or self._longest_prefix(p, self.entries))
-                   for p in prompts]
-            replies, logprobs, kvs = self._decode(model, prompts, kvs)
+            bases = [self._longest_prefix(p, shared) or self._longest_prefix(p, self.entries) for p in prompts]
+            kvs = [self._prefill(model, p, base) for p, base in zip(prompts, bases, strict=True)]
+            sources = [None if base is None else base.source for base in bases]
+            replies, logprobs, kvs = self._decode(model, prompts, kvs, sources)
         kept, total = [], 0
-        for prompt, reply, kv in zip(prompts, replies, kvs, strict=True):
+        for prompt, reply, kv, source in zip(prompts, replies, kvs, sources, strict=True):
             ids = (prompt + reply)[:-1]  # generate never feeds its last sampled token
             if total + len(ids) <= self.max_cached_tokens:
-                kept.append(_Entry(ids, kv))
+                kept.append(_Entry(ids, kv, source))
                 total += len(ids)
         self.entries = kept  # episodes that ended (not continued in this call) give their caches back
         return replies, (logprobs if self.return_logprobs else None)
@@ -145,8 +153,10 @@ class CachedGenerate:
         self.processed_tokens += len(suffix)
         return [(layer.keys, layer.values) for layer in cache.layers]
 
-    def _decode(self, model, prompts: list[list[int]], kvs: list[KV | None]):
-        """One `generate` over all prompts on their stacked, left-padded caches; each row's caches cut back out."""
+    def _decode(self, model, prompts: list[list[int]], kvs: list[KV | None], sources: list[tuple[int, int] | None]):
+        """One `generate` over all prompts on their stacked, left-padded caches; each row's caches cut back out.
+        Rows whose caches start with copies of one snapshot are told to the attention (`sink_flex.shared_prefix`),
+        which then reads those keys once per group instead of once per row."""
         device = next(model.parameters()).device
         cached = [len(p) - 1 for p in prompts]
         width = max(cached)
@@ -162,11 +172,15 @@ class CachedGenerate:
             stacked.layers.append(_GrowingLayer.holding(keys, values, width, reserve))
         pad_id = self.generation_config.pad_token_id
         pad_id = self.eos_token_ids[0] if pad_id is None else pad_id
-        input_ids = torch.tensor([[pad_id] * pad + p for p, pad in zip(prompts, pads, strict=True)], device=device)
-        attention_mask = torch.tensor([[0] * pad + [1] * len(p) for p, pad in zip(prompts, pads, strict=True)],
-                                      device=device)
-        out = model.generate(input_ids, attention_mask=attention_mask, cache=stacked,
-                             generation_config=self.generation_config)
+        # filled through numpy: torch.tensor on a batch of 8K-token lists took 0.3 s a call
+        ids = np.full((len(prompts), width + 1), pad_id, dtype=np.int64)
+        for row, (prompt, pad) in enumerate(zip(prompts, pads, strict=True)):
+            ids[row, pad:] = prompt
+        input_ids = torch.from_numpy(ids).to(device)
+        attention_mask = (torch.arange(width + 1)[None] >= torch.tensor(pads)[:, None]).long().to(device)
+        with shared_prefix(_layout(sources, pads, device)):
+            out = model.generate(input_ids, attention_mask=attention_mask, cache=stacked,
+                                 generation_config=self.generation_config)
         replies, logprobs, row_kvs = [], [], []
         layers = [(layer.keys, layer.values) for layer in out.cache.layers]
         for i, pad in enumerate(pads):
@@ -194,7 +208,8 @@ class CachedGenerate:
         snapshots = []
         for prompt, n in counts.items():
             if n >= 2 and len(prompt) >= 2:
-                snapshots.append(_Entry(list(prompt[:-1]), self._prefill(model, list(prompt), None)))
+                source = (next(self._snapshot_ids), len(prompt) - 1)
+                snapshots.append(_Entry(list(prompt[:-1]), self._prefill(model, list(prompt), None), source))
         return snapshots
 
     @staticmethod
@@ -208,6 +223,24 @@ class CachedGenerate:
         best = None
         for e in entries:
             n = len(e.ids)
-            if n < len(prompt) and (best is None or n > len(best.ids)) and prompt[:n] == e.ids:
+            # the last token first: episodes of a group share thousands of leading tokens, and a whole-list compare
+            # per entry and prompt was a tenth of a 96-episode rollout
+            if (0 < n < len(prompt) and (best is None or n > len(best.ids)) and prompt[n - 1] == e.ids[-1]
+                    and prompt[:n] == e.ids):
                 best = e
         return best
+
+
+def _layout(sources: list[tuple[int, int] | None], pads: list[int], device) -> SharedPrefix | None:
+    """The stacked cache's shared spans: rows whose first keys are copies of one snapshot's (two rows or more)."""
+    members: dict[tuple[int, int], list[int]] = {}
+    for row, source in enumerate(sources):
+        if source is not None:
+            members.setdefault(source, []).append(row)
+    own_start = torch.tensor(pads, dtype=torch.long, device=device)
+    groups = []
+    for (_, n), rows in members.items():
+        if len(rows) >= 2:
+            own_start[rows] += n
+            groups.append((torch.tensor(rows, device=device), rows[0], pads[rows[0]], pads[rows[0]] + n))
+    return SharedPrefix(tuple(groups), own_start) if groups else None

@@ -11,6 +11,8 @@ get plain attention. The dispatcher picks one kernel per call (:func:`select_ker
   prefill after a cache, decode (a single query also under a sliding window and prefix), prefix-tree rows without
   a window that bites (the packer's full-attention layers): PyTorch's CPU flash kernel once per part, merged by its
   lse, which also gives the sink rescale (:mod:`.sdpa`), with or without sinks;
+* kernel choice ``auto``, CPU, fp32, a batched decode step inside :func:`.shared.shared_prefix` on a layer without a
+  window: the CPU flash kernel reading each group's shared keys once for all its rows (:mod:`.sdpa`);
 * ``flex``: compiled FlexAttention (:mod:`.flex_cuda`), the default on CUDA; never run uncompiled there;
 * ``blockwise``: exact row-block / key-chunk attention in plain PyTorch (:mod:`.blockwise`), on CPU what the flash
   kernel does not take (a sliding window's band, packed documents with one, unrecognized mask functions, bf16,
@@ -32,7 +34,7 @@ from transformers import AttentionInterface, AttentionMaskInterface
 from transformers.masking_utils import bidirectional_mask_function, causal_mask_function, prepare_padding_mask
 
 from . import flex_cuda
-from .blocks import PrefixTreeBlockMask, mask_parts
+from .blocks import PrefixTreeBlockMask, mask_parts, same_in_every_row
 from .blockwise import blockwise_attention
 from .masks import (
     SinkFlexMask,
@@ -41,7 +43,8 @@ from .masks import (
     offset_mask,
     visible_prefix_length,
 )
-from .sdpa import flash_parts, flash_parts_supported, sdpa_causal
+from .sdpa import flash_parts, flash_parts_supported, flash_shared_prefix, sdpa_causal
+from .shared import SharedPrefix, current_shared_prefix
 
 __all__ = ["KERNELS", "KERNEL_ENV", "common_dtype", "compiles_flex", "select_kernel", "sink_flex_attention_forward", "sink_flex_mask", "sink_rescale",
            "to_mask"]
@@ -144,11 +147,23 @@ def _dense_parts(mask, query, key):
         return mask.parts if lengths_match and query.shape[0] == 1 else None
     if query.shape[0] > 1 and query.shape[2] <= DECODE_MAX_QUERIES:
         # batched decode: one blockwise matmul over the stacked rows beat a flash call per row (rollout benchmark,
-        # 12.3-13.0 s against 13.3-13.6 s) and the one-call flash at 4K-8K cached keys (attention_speed --batch 8)
+        # 12.3-13.0 s against 13.3-13.6 s) and the one-call flash at 4K-8K cached keys (attention_speed --batch 8);
+        # one flash call serves them all only when every row sees the same keys (a sliding layer's last window)
+        if isinstance(mask, SinkFlexMask) and (mask.q_len, mask.kv_len) == (query.shape[2], key.shape[2]):
+            return same_in_every_row(mask_parts(mask), query.shape[0])
         return None
     if isinstance(mask, SinkFlexMask) and (mask.q_len, mask.kv_len) == (query.shape[2], key.shape[2]):
         return mask_parts(mask)
     return None
+
+
+def _reads_shared_prefix(mask, query, key, layout: SharedPrefix) -> bool:
+    """A decode step of the layout's rows on a layer where each query sees its row's whole shared span."""
+    if query.shape[0] != layout.batch_size:
+        raise ValueError(f"sink_flex: a shared_prefix layout of {layout.batch_size} rows is active, but attention "
+                         f"was called on {query.shape[0]} rows")
+    return (isinstance(mask, SinkFlexMask) and mask.window is None and mask.extra is None
+            and query.shape[2] <= DECODE_MAX_QUERIES and (mask.q_len, mask.kv_len) == (query.shape[2], key.shape[2]))
 
 
 def _plain_causal(parts, query) -> bool:
@@ -192,6 +207,10 @@ def sink_flex_attention_forward(
     kernel = select_kernel(choice, query, needs_grad)
 
     # a forced kernel runs as forced
+    layout = current_shared_prefix() if choice == "auto" and not needs_grad else None
+    if layout is not None and _reads_shared_prefix(mask, query, key, layout) and flash_parts_supported(
+            query, key, value, s_aux):
+        return flash_shared_prefix(query, key, value, mask, layout, scale, s_aux).transpose(1, 2).contiguous(), None
     parts = _dense_parts(mask, query, key) if choice == "auto" else None
     if parts is not None and s_aux is None and _plain_causal(parts, query):
         return sdpa_causal(query, key, value, parts, scale).transpose(1, 2).contiguous(), None

@@ -12,8 +12,10 @@ import torch
 
 from .blocks import Parts
 from .checkpointing import kept_or_computed
+from .masks import SinkFlexMask
+from .shared import SharedPrefix
 
-__all__ = ["FlashPartsCPU", "flash_parts", "flash_parts_supported", "sdpa_causal"]
+__all__ = ["FlashPartsCPU", "flash_parts", "flash_parts_supported", "flash_shared_prefix", "sdpa_causal"]
 
 _flash = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu
 _flash_backward = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward
@@ -112,6 +114,70 @@ def flash_parts(query, key, value, parts: Parts, scale: float, sinks=None) -> to
     if torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (query, key, value, sinks)):
         return FlashPartsCPU.apply(query, key, value, sinks, scale, parts)
     return _parts_forward(query, key, value, sinks, scale, parts)[0]  # decode and logprob passes: no autograd node
+
+
+def flash_shared_prefix(query, key, value, mask: SinkFlexMask, layout: SharedPrefix, scale: float,
+                        sinks=None) -> torch.Tensor:
+    """Batched decode on the CPU flash kernel, reading each group's shared keys (:class:`.shared.SharedPrefix`) once.
+
+    Every row attends its own keys (those from ``own_start`` on, as ``mask`` allows) in a call with an additive mask
+    over the span they cover (one call for the rows in groups, one for the others, so that a row in no group does
+    not widen everyone's span); each group's queries, stacked as the queries of one row, attend the group's shared
+    span in one more call, which reads those keys once instead of once per row. The two merge by their lse, and the
+    sink is the usual rescale. Exact for a mask under which every query sees its row's whole shared span (no window
+    there), and for decoding only (no autograd node).
+    """
+    rows_total, heads, q_len, dim = query.shape
+    out = query.new_empty(rows_total, heads, q_len, value.shape[-1])
+    lse = query.new_empty(rows_total, heads, q_len)
+    for rows in _own_key_buckets(layout):
+        own_start = layout.own_start if rows is None else layout.own_start[rows]
+        first = int(own_start.min())
+        keys = torch.arange(first, key.shape[2], device=query.device)
+        batch = torch.arange(rows_total, device=query.device)[:, None, None]
+        head = torch.zeros((), dtype=torch.long, device=query.device)
+        visible = mask.mask_mod(batch, head, torch.arange(q_len, device=query.device)[None, :, None],
+                                keys[None, None, :])
+        visible = _take(torch.broadcast_to(visible, (rows_total, q_len, keys.shape[0])), rows)
+        visible = visible & (keys[None, None, :] >= own_start.to(query.device)[:, None, None])
+        bias = query.new_zeros(visible.shape[0], 1, q_len, keys.shape[0]).masked_fill_(~visible[:, None],
+                                                                                      float("-inf"))
+        own, own_lse = _flash(_take(query, rows), _take(key[:, :, first:], rows), _take(value[:, :, first:], rows),
+                              0.0, False, attn_mask=bias, scale=scale)
+        if rows is None:
+            out, lse = own, own_lse
+        else:
+            out[rows], lse[rows] = own, own_lse
+    for rows, source, k0, k1 in layout.groups:
+        n = rows.shape[0]
+        stacked = query[rows].transpose(0, 1).reshape(1, heads, n * q_len, dim)  # the group's queries as one row
+        shared, shared_lse = _flash(stacked, key[source : source + 1, :, k0:k1], value[source : source + 1, :, k0:k1],
+                                    0.0, False, scale=scale)
+        shared = shared.reshape(heads, n, q_len, -1).transpose(0, 1)
+        shared_lse = shared_lse.reshape(heads, n, q_len).transpose(0, 1)
+        total = torch.logaddexp(lse[rows], shared_lse)
+        out[rows] = (lse[rows] - total).exp_().unsqueeze(-1) * out[rows] + (shared_lse - total).exp_().unsqueeze(
+            -1) * shared
+        lse[rows] = total
+    if sinks is None:
+        return out
+    return out.mul_(torch.sigmoid(lse - sinks[:, None]).unsqueeze(-1))
+
+
+def _take(t: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
+    return t if rows is None else t[rows]
+
+
+def _own_key_buckets(layout: SharedPrefix) -> list[torch.Tensor | None]:
+    """Rows whose own keys one call covers: all (None) when every row is in a group, else those in groups and the
+    rest."""
+    grouped = torch.zeros(layout.batch_size, dtype=torch.bool)
+    for rows, *_ in layout.groups:
+        grouped[rows.cpu()] = True
+    if bool(grouped.all()):
+        return [None]
+    return [rows.to(layout.own_start.device) for rows in (grouped.nonzero()[:, 0], (~grouped).nonzero()[:, 0])
+            if rows.numel()]
 
 
 def sdpa_causal(query, key, value, parts: Parts, scale: float) -> torch.Tensor:

@@ -1,0 +1,70 @@
+"""Batched decode over rows that share their first keys: :class:`SharedPrefix` says which rows hold copies of the
+same keys, and :func:`shared_prefix` makes it known to the attention calls of a ``generate``.
+
+Why: a group of rollouts starts from one prompt, and a left-padded batch cache holds one copy of that prompt's keys
+per row. Decode is bandwidth-bound on CPU, so reading the copy once for the whole group (its queries stacked as one
+row, :func:`.sdpa.flash_shared_prefix`) instead of once per row is most of a step's attention saved. The layout is
+the caller's knowledge (it copied the keys), which a model's attention call cannot see, hence a context, as
+``torch.nn.attention.sdpa_kernel`` is one. Left out: prefixes shared by some rows of another group (no nesting).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+from dataclasses import dataclass
+
+import torch
+
+__all__ = ["SharedPrefix", "current_shared_prefix", "shared_prefix"]
+
+_current = threading.local()
+
+
+@dataclass(frozen=True)
+class SharedPrefix:
+    """Key layout of a batched decode (``B`` rows, keys left-padded, new keys appended at the end).
+
+    ``groups``: per group, ``(rows, source, k0, k1)``: the rows whose first ``k1 - k0`` real keys and values are the
+    same, bit for bit, in every layer, and the key span ``[k0, k1)`` of row ``source`` (one of them) that is read for
+    all. ``own_start[b]``: the first key of row ``b`` after its shared span (its first real key if it is in no group);
+    row ``b``'s copy of its group's span ends there. Only full-attention layers use it: every query of a row sees its
+    whole shared span.
+    """
+
+    groups: tuple[tuple[torch.Tensor, int, int, int], ...]
+    own_start: torch.Tensor  # [B] long
+
+    def __post_init__(self):
+        batch, seen = self.own_start.shape[0], set()
+        for rows, source, k0, k1 in self.groups:
+            members = rows.tolist()
+            if not 0 <= k0 < k1 or source not in members or seen & set(members) or not all(0 <= r < batch
+                                                                                        for r in members):
+                raise ValueError(f"SharedPrefix: bad group (rows {members}, source {source}, keys [{k0}, {k1})) for "
+                                 f"a batch of {batch} rows (spans must be non-empty, rows disjoint and in the batch, "
+                                 "the source one of the rows)")
+            if int(self.own_start[source]) != k1 or bool((self.own_start[rows] < k1 - k0).any()):
+                raise ValueError(f"SharedPrefix: own_start of the rows {members} must end their copy of keys "
+                                 f"[{k0}, {k1}) (the source's at {k1})")
+            seen |= set(members)
+
+    @property
+    def batch_size(self) -> int:
+        return self.own_start.shape[0]
+
+
+@contextlib.contextmanager
+def shared_prefix(layout: SharedPrefix | None):
+    """Inside, batched decode steps of ``layout.batch_size`` rows read each group's shared keys once (CPU, fp32,
+    kernel choice ``auto``; other calls are unchanged). ``None`` is allowed and changes nothing."""
+    outer = getattr(_current, "layout", None)
+    _current.layout = layout
+    try:
+        yield layout
+    finally:
+        _current.layout = outer
+
+
+def current_shared_prefix() -> SharedPrefix | None:
+    return getattr(_current, "layout", None)
