@@ -50,6 +50,7 @@ class EvalArguments:
     output_dir: str = field(default="outputs/eval-retail", metadata={"help": "Where results go."})
     seed: int = field(default=0, metadata={"help": "Sampling seed."})
     use_cpu: bool = field(default=False, metadata={"help": "Run on CPU even if a GPU exists."})
+    cpu_threads: int | None = ru.cpu_threads_field()
 
 
 def trainer_config(a: EvalArguments, workdir: str):
@@ -198,6 +199,7 @@ def main(argv: list[str] | None = None) -> dict:
     from transformers import HfArgumentParser
 
     (a,) = HfArgumentParser(EvalArguments).parse_args_into_dataclasses(argv)
+    ru.use_cpu_threads(a.cpu_threads, a)
     res = evaluate(a)
     write_outputs(res, a.output_dir)
     print_table(res)

@@ -57,6 +57,7 @@ class RetailArguments:
         "help": "Print the plan (policy model and its vLLM server command, user endpoint and model name, tasks, world "
                 "size, devices) and its problems, then exit without loading weights or training: 0 if none, else "
                 "one error: line (recipes/dry_run.py). Needs no GPU; contacts nothing."})
+    cpu_threads: int | None = ru.cpu_threads_field()
     accelerate_config: str | None = field(default=None, metadata={
         "help": "Dry run only: the accelerate config the run will be launched with (accelerate launch --config_file), "
                 "for its world size and backend; default: WORLD_SIZE or 1. A real run uses its launcher's."})
@@ -154,6 +155,7 @@ def main(argv: list[str] | None = None, callbacks: tuple = ()) -> dict:
         return dry_run.report(script, args, model_args, parse_note)
     attn = ru.check_attn_implementation(model_args.attn_implementation)
     ru.check_output_dir(args.output_dir, args.resume_from_checkpoint, script.overwrite_output_dir)
+    ru.use_cpu_threads(script.cpu_threads, args)  # before the warm-start build, which runs in this process
     resume = resume_point(args)
     train, evaluation = task_datasets(script)
     args.env_id = ru.env_id_for(script.domain, args.env_id)

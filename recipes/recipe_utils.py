@@ -165,6 +165,34 @@ def cuda_in_use(args) -> bool:
     return torch.cuda.is_available() and not getattr(args, "use_cpu", False)
 
 
+def cpu_threads_field():
+    """The recipes' `cpu_threads` field (one help text for all of them)."""
+    return dataclasses.field(default=None, metadata={
+        "help": "torch threads of each process when it runs on CPU. Default: OMP_NUM_THREADS when you set it, else "
+                "the cores this process may use, shared among the machine's local processes. Under `accelerate "
+                "launch` OMP_NUM_THREADS is accelerate's (without `--cpu` it sets 1, its num_cpu_threads_per_process "
+                "default, which would leave all but one core idle), so there only this field sets fewer."})
+
+
+def use_cpu_threads(threads: int | None, args) -> int | None:
+    """Set torch's thread count for a CPU run (see `cpu_threads_field`); a GPU run is left alone. Returns the count
+    set, or None where torch keeps its own."""
+    import torch
+
+    if cuda_in_use(args):
+        return None
+    launched_by_accelerate = "ACCELERATE_DYNAMO_BACKEND" in os.environ  # set by every `accelerate launch`
+    if threads is None and "OMP_NUM_THREADS" in os.environ and not launched_by_accelerate:
+        return None  # the user's own setting, which torch already follows
+    if threads is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        threads = max(1, cores // max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1"))))
+    if threads < 1:
+        raise RecipeError(f"cpu_threads must be >= 1, got {threads}")
+    torch.set_num_threads(threads)
+    return threads
+
+
 def load_tokenizer(name_or_path: str):
     """`(tokenizer, end-of-turn ids)` without the weights; the ids are TRL's `eos_token_ids` for this checkpoint."""
     from transformers import AutoTokenizer, GenerationConfig

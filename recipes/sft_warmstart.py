@@ -49,6 +49,7 @@ class WarmStartArguments:
     max_packed_tokens: int | None = field(default=None, metadata={
         "help": "With pack_episodes: token budget of one packed row (None: the largest prefix tree)."})
     overwrite_output_dir: bool = field(default=False, metadata={"help": "Delete a previous run in output_dir first."})
+    cpu_threads: int | None = ru.cpu_threads_field()
 
 
 def parse_args(argv: list[str] | None = None):
@@ -107,6 +108,7 @@ def build(argv: list[str] | None = None):
     script, args, model_args = parse_args(argv)
     attn = ru.check_attn_implementation(model_args.attn_implementation)
     ru.check_output_dir(args.output_dir, args.resume_from_checkpoint, script.overwrite_output_dir)
+    ru.use_cpu_threads(script.cpu_threads, args)
     if args.bf16 and not ru.cuda_in_use(args):
         args.bf16 = False  # CPU bf16 autocast is slower here and too coarse for the tiny model's loss
     tasks = ru.task_set(script.domain, script.split, script.task_ids, script.num_tasks, script.task_seed)

@@ -131,3 +131,44 @@ def test_a_shaped_reward_never_reaches_the_task_reward_metrics():
     assert "reward 0.333 | shaped 0.417 | success 0.33" in line
     unshaped = [episode("t", 1.0), episode("t", 0.0)]
     assert "shaped" not in step_line({**metrics.compute(unshaped, "train"), "step": 1}, 2)
+
+
+def test_extra_groups_rolled_out_beside_the_batch_replace_its_flat_groups_in_the_same_pass():
+    run = FakeRollout()
+    sampler = DynamicSampler([{"task_id": "mixed"}], group_size=4, max_rounds=2, seed=0, extra_groups=3)
+    rows, _ = batch("never", "mixed", "always")
+    out_rows, episodes, flat_left, stats = sampler.sample(rows, run, step=0)
+    assert run.calls == [["never"] * 4 + ["mixed"] * 4 + ["always"] * 4 + ["mixed"] * 12]  # one pass, no refill
+    assert len(out_rows) == len(episodes) == 12 and flat_left == []
+    assert [r["task_id"] for r in out_rows] == ["mixed"] * 12 and not any(is_flat(episodes[i:i + 4])
+                                                                         for i in (0, 4, 8))
+    assert stats == {"sampling/flat_groups_first": 2 / 3, "sampling/flat_groups_left": 0.0,
+                     "sampling/resampled_episodes": 0.0, "sampling/extra_groups_used": 2.0}
+    # every group rolled out counts towards the weights, the unused extra included
+    assert sampler.groups == {"never": 1, "mixed": 4, "always": 1} and sampler.mixed["mixed"] == 4
+
+
+def test_extra_groups_that_are_flat_are_never_used():
+    sampler = DynamicSampler([{"task_id": "always"}], group_size=4, max_rounds=1, seed=0, extra_groups=2)
+    run = FakeRollout()
+    rows = [{"task_id": "never"}] * 4
+    out_rows, episodes, flat_left, stats = sampler.sample(rows, run, step=5)
+    assert run.calls[0] == ["never"] * 4 + ["always"] * 8
+    assert stats["sampling/extra_groups_used"] == 0.0 and flat_left == [0, 1, 2, 3]  # the refill was flat too
+    assert len(run.calls) == 2 and sampler.groups["always"] == 3  # two extras and one refill, all counted
+    with pytest.raises(ValueError, match="extra_groups"):
+        DynamicSampler([{"task_id": "x"}], group_size=4, max_rounds=1, seed=0, extra_groups=-1)
+
+
+def test_without_extra_groups_sample_is_one_rollout_then_refill():
+    tasks = [{"task_id": "mixed"}, {"task_id": "never"}]
+    rows = [{"task_id": t} for t in ("never", "mixed") for _ in range(4)]
+    results = []
+    for how in ("sample", "refill"):
+        sampler, run = DynamicSampler(tasks, group_size=4, max_rounds=2, seed=3), FakeRollout()
+        if how == "sample":
+            out = sampler.sample(rows, run, step=2)
+        else:
+            out = sampler.refill(rows, run(rows), run, step=2)
+        results.append(([r["task_id"] for r in out[0]], [e.reward for e in out[1]], out[2], run.calls))
+    assert results[0] == results[1]

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import types
 from pathlib import Path
 
 import gymnasium
@@ -401,3 +402,26 @@ def test_closing_table_gives_each_evaluation_its_standard_error():
                     f"+0.250 = {ratio:+.1f} SE")
     assert grpo_retail.evaluation_change(evaluations[:1]).startswith("0.250 ± ")
     assert grpo_retail.evaluation_change([]) == "n/a"
+
+
+def test_cpu_threads_use_every_core_under_accelerate_and_respect_the_users_setting(monkeypatch):
+    import torch
+
+    before = torch.get_num_threads()
+    cpu = types.SimpleNamespace(use_cpu=True)
+    cores = len(os.sched_getaffinity(0))
+    try:
+        monkeypatch.setenv("OMP_NUM_THREADS", "1")
+        monkeypatch.setenv("ACCELERATE_DYNAMO_BACKEND", "NO")  # what `accelerate launch` sets beside its OMP default
+        monkeypatch.setenv("LOCAL_WORLD_SIZE", "1")
+        assert ru.use_cpu_threads(None, cpu) == cores == torch.get_num_threads()
+        monkeypatch.setenv("LOCAL_WORLD_SIZE", str(2 * cores))
+        assert ru.use_cpu_threads(None, cpu) == 1  # never below one thread a process
+        assert ru.use_cpu_threads(1, cpu) == 1 == torch.get_num_threads()  # the field wins
+        monkeypatch.delenv("ACCELERATE_DYNAMO_BACKEND")
+        torch.set_num_threads(before)
+        assert ru.use_cpu_threads(None, cpu) is None and torch.get_num_threads() == before  # the user's own OMP
+        with pytest.raises(ru.RecipeError, match="cpu_threads must be >= 1"):
+            ru.use_cpu_threads(0, cpu)
+    finally:
+        torch.set_num_threads(before)

@@ -257,6 +257,30 @@ def test_dynamic_sampling_trains_on_groups_with_signal(tiny_checkpoint, tmp_path
     assert all(0.0 <= f <= 1.0 for f in left) and min(left) < 0.5
 
 
+def test_oversampled_groups_are_rolled_out_in_the_batch_pass(tiny_checkpoint, tmp_path):
+    """With `oversample_groups`, each round's first pass holds the batch and the extra groups; an extra coin group
+    with signal takes the flat group's place without a refill round, and the episodes written are the batch's."""
+    model, tok = load(tiny_checkpoint)
+    logs = Logs()
+    args = config(tmp_path, dynamic_sampling=True, max_resample_rounds=2, oversample_groups=2, log_episodes_steps=1,
+                  max_steps=3)
+    tasks = Dataset.from_list([{"task_id": "flat"}, {"task_id": "coin"}])
+    trainer = MultiTurnGRPOTrainer(model, args, env_factory=CoinEnv, train_dataset=tasks, processing_class=tok,
+                                   callbacks=[logs])
+    sizes, run = [], trainer.rollout_worker.run
+    trainer.rollout_worker.run = lambda rows: sizes.append(len(rows)) or run(rows)
+    trainer.train()
+    train = [entry for entry in logs.logs if "loss" in entry]
+    assert sizes.count(8) == 3 and all(size in (8, 2, 4) for size in sizes)  # batch + 2 extras; refills: 1-2 groups
+    records = [json.loads(line) for line in (tmp_path / EPISODES_FILE).read_text().splitlines()]
+    assert len(records) == 3 * 4  # the batch's episodes only, extras that were not used are not written
+    for entry in train:  # a refill round runs exactly when the extras with signal were fewer than the flat groups
+        flat, used = round(entry["sampling/flat_groups_first"] * 2), entry["sampling/extra_groups_used"]
+        assert 0 <= used <= flat and (entry["sampling/resampled_episodes"] > 0) == (used < flat)
+    with pytest.raises(ValueError, match="needs dynamic_sampling"):
+        config(tmp_path, oversample_groups=1)
+
+
 def test_dynamic_sampling_needs_a_map_style_dataset(tiny_checkpoint, tmp_path):
     model, tok = load(tiny_checkpoint)
     stream = Dataset.from_list([{"task_id": "coin"}]).to_iterable_dataset()

@@ -184,6 +184,14 @@ class MultiTurnGRPOConfig(GRPOConfig):
         default=2,
         metadata={"help": "With dynamic_sampling: extra rollout rounds per training batch, at most."},
     )
+    oversample_groups: int = field(
+        default=0,
+        metadata={
+            "help": "With dynamic_sampling: groups drawn as refills are and rolled out in the same pass as each "
+            "training batch; those with signal replace its flat groups, so that most refills need no extra "
+            "rollout round (DAPO over-samples likewise). Unused ones only count towards the task weights."
+        },
+    )
     success_threshold: float = field(
         default=1.0,
         metadata={"help": "An episode whose reward is at least this counts as a success (tau2 pass: 1.0)."},
@@ -254,6 +262,9 @@ class MultiTurnGRPOConfig(GRPOConfig):
             raise ValueError(f"max_packed_tokens must be >= 1 or None, got {self.max_packed_tokens}")
         if self.max_resample_rounds < 0:
             raise ValueError(f"max_resample_rounds must be >= 0, got {self.max_resample_rounds}")
+        if self.oversample_groups < 0 or (self.oversample_groups and not self.dynamic_sampling):
+            raise ValueError(f"oversample_groups must be >= 0 and needs dynamic_sampling, got {self.oversample_groups}"
+                             f" with dynamic_sampling={self.dynamic_sampling}")
         if self.log_episodes_steps < 0 or self.reward_window < 1:
             raise ValueError("log_episodes_steps must be >= 0 and reward_window >= 1")
         if self.remove_unused_columns:

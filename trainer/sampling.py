@@ -1,5 +1,6 @@
-"""Dynamic sampling (DAPO): training groups whose rewards are all equal carry no advantage, so they are rolled out
-again on other tasks, drawn where outcomes have been mixed, until the batch has signal or the budget is spent.
+"""Dynamic sampling (DAPO): training groups whose rewards are all equal carry no advantage, so they are replaced by
+groups of other tasks, drawn where outcomes have been mixed: first by extra groups rolled out in the same pass as the
+batch (DAPO over-samples the same way), then by rolling out again, until the batch has signal or the budget is spent.
 
 TRL's `GRPOWithReplayBufferTrainer` answers the same problem by refilling flat groups with earlier high-reward groups;
 that replays stale, off-policy episodes whose old logprobs TRL would have to trust, and it lives in `trl.experimental`.
@@ -39,15 +40,23 @@ class DynamicSampler:
     of that task's groups in this run that had signal, with a uniform prior, so a task the policy always or never
     solves is drawn less and less (a curriculum that follows the policy instead of the warm start).
 
+    `extra_groups` groups are drawn that way before the batch's rollout and rolled out with it (:meth:`sample`):
+    a batched decode costs little per extra row, while a refill round costs a whole rollout pass, most of its time
+    in per-step work that does not shrink with fewer rows. Extras with signal replace the batch's flat groups in
+    draw order; the others are dropped, their outcomes still counted in the weights.
+
     `any_process(flag)` is True when `flag` is True on any process: every process runs the same number of refill
     rounds (possibly with no episode of its own), since generation and forwards may be collective.
     """
 
     def __init__(self, rows: Sequence[dict[str, Any]], group_size: int, max_rounds: int, seed: int,
-                 any_process: Callable[[bool], bool] = bool):
+                 any_process: Callable[[bool], bool] = bool, extra_groups: int = 0):
         if group_size < 2:
             raise ValueError(f"dynamic sampling needs groups of at least 2 rollouts, got num_generations={group_size}")
+        if extra_groups < 0:
+            raise ValueError(f"dynamic sampling: extra_groups must be >= 0, got {extra_groups}")
         self.rows, self.group_size, self.max_rounds, self.seed = [dict(r) for r in rows], group_size, max_rounds, seed
+        self.extra_groups = extra_groups
         self.keys = [task_key(r) for r in self.rows]
         self.any_process = any_process
         self.groups: dict[str, int] = defaultdict(int)
@@ -79,6 +88,34 @@ class DynamicSampler:
                 flat.append(span)
         return flat
 
+    def draw(self, n: int, seed: Sequence[int]) -> list[dict]:
+        """`n` groups' rows (each task repeated `group_size` times), tasks drawn by :meth:`weights`."""
+        rng = np.random.default_rng(list(seed))
+        drawn = [self.rows[int(i)] for i in rng.choice(len(self.rows), size=n, p=self.weights())]
+        return [dict(row) for row in drawn for _ in range(self.group_size)]
+
+    def sample(self, rows: list[dict], run: Callable[[list[dict]], list[Episode]], step: int
+               ) -> tuple[list[dict], list[Episode], list[int], dict[str, float]]:
+        """Roll out a training batch with `extra_groups` drawn groups beside it, put extras with signal in place of
+        its flat groups (the first flat group gets the first such extra), then roll out again what is still flat,
+        as :meth:`refill` does. Returns what :meth:`refill` returns."""
+        rows = list(rows)
+        extra = self.draw(self.extra_groups, (self.seed, step, 0, 1)) if self.extra_groups else []
+        everything = run(rows + extra)
+        episodes, extra_episodes = everything[: len(rows)], everything[len(rows):]
+        spans = self.split(rows, episodes)
+        flat = self.observe(rows, episodes, spans)
+        extra_spans = self.split(extra, extra_episodes) if extra else []
+        extra_flat = self.observe(extra, extra_episodes, extra_spans)
+        usable = [span for span in extra_spans if span not in extra_flat][: len(flat)]
+        for span, replacement in zip(flat, usable, strict=False):
+            for i, j in zip(span, replacement, strict=True):
+                rows[i], episodes[i] = extra[j], extra_episodes[j]
+        rows, episodes, flat_left, stats = self._rounds(rows, episodes, spans, flat[len(usable):], run, step,
+                                                        len(flat))
+        stats["sampling/extra_groups_used"] = float(len(usable))
+        return rows, episodes, flat_left, stats
+
     def refill(self, rows: list[dict], episodes: list[Episode], run: Callable[[list[dict]], list[Episode]],
                step: int) -> tuple[list[dict], list[Episode], list[int], dict[str, float]]:
         """Roll out flat groups again on drawn tasks, up to `max_rounds` times. Returns the batch's rows and
@@ -87,13 +124,14 @@ class DynamicSampler:
         rows, episodes = list(rows), list(episodes)
         spans = self.split(rows, episodes)
         flat = self.observe(rows, episodes, spans)
-        first, redone = len(flat), 0
+        return self._rounds(rows, episodes, spans, flat, run, step, len(flat))
+
+    def _rounds(self, rows, episodes, spans, flat, run, step: int, first: int):
+        redone = 0
         for round_ in range(self.max_rounds):
             if not self.any_process(bool(flat)):
                 break
-            rng = np.random.default_rng([self.seed, step, round_])
-            drawn = [self.rows[int(i)] for i in rng.choice(len(self.rows), size=len(flat), p=self.weights())]
-            batch = [dict(row) for row in drawn for _ in range(self.group_size)]
+            batch = self.draw(len(flat), (self.seed, step, round_))
             fresh = run(batch)
             redone += len(fresh)
             for j, span in enumerate(flat):

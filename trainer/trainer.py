@@ -163,8 +163,10 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
                 raise ValueError("dynamic_sampling draws replacement tasks from the train dataset: it needs a "
                                  f"map-style datasets.Dataset, got {type(train_dataset).__name__}")
             rank = self.accelerator.process_index
-            self.dynamic_sampler = DynamicSampler(train_dataset, args.num_generations, args.max_resample_rounds,
-                                                  seed=args.seed * 1_000_003 + rank, any_process=lambda flag: self.rollout_worker.global_max(int(flag)) > 0)
+            self.dynamic_sampler = DynamicSampler(
+                train_dataset, args.num_generations, args.max_resample_rounds, seed=args.seed * 1_000_003 + rank,
+                any_process=lambda flag: self.rollout_worker.global_max(int(flag)) > 0,
+                extra_groups=args.oversample_groups)
         self.episode_metrics = EpisodeMetrics(self.accelerator, args.success_threshold, args.reward_window)
         self.evaluations: dict[int, list[float]] = {}  # eval step -> task reward of every scored episode
         self.episodes_path = Path(args.output_dir) / EPISODES_FILE
@@ -174,13 +176,15 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
     def _rollout(self, prompts: list, trainer: GRPOTrainer) -> dict[str, Any]:
         """TRL's `rollout_func`: run the batch's episodes and hand TRL their tokens, masks and rewards."""
         start, rows = time.perf_counter(), adapter.current_rows(self)
-        episodes, flat = self.rollout_worker.run(rows), set()
+        flat = set()
         if self.dynamic_sampler is not None and adapter.mode(self) == "train":
-            rows, episodes, flat_left, stats = self.dynamic_sampler.refill(rows, episodes, self.rollout_worker.run,
+            rows, episodes, flat_left, stats = self.dynamic_sampler.sample(rows, self.rollout_worker.run,
                                                                            self.state.global_step)
             flat = set(flat_left)
             for name, value in stats.items():
                 adapter.log_metric(self, name, value, "train")
+        else:
+            episodes = self.rollout_worker.run(rows)
         seconds = time.perf_counter() - start
         self._rollout_seconds += seconds
         self.last_episodes = episodes
