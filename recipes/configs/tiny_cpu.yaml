@@ -20,8 +20,7 @@ max_episode_tokens: 10240           # their expert episodes are 7.7K-9.0K tokens
 mask_truncated_episodes: true       # episodes cut by a budget (mostly garbage) carry no loss, only their reward 0
 dynamic_sampling: true              # a group whose 8 rewards are all equal is rolled out again on another task,
 max_resample_rounds: 2              # up to twice (tasks drawn by how often their groups had signal)
-oversample_groups: 1                # one more drawn group rolled out beside each batch takes a flat group's place
-                                    # without a refill round (a refill pass costs nearly a whole round)
+oversample_groups: 0                # extra groups beside each batch: measured slower here (README), so none
 
 output_dir: outputs/grpo-retail-tiny
 use_cpu: true
