@@ -2,6 +2,7 @@
 
     python benchmarks/attention_speed.py --lengths 1024 2048 4096 8192 --heads 8 --kv-heads 2 --head-dim 32
     python benchmarks/attention_speed.py --decode --lengths 1024 8192 --heads 9 --kv-heads 3 --head-dim 64
+    python benchmarks/attention_speed.py --decode --batch 16 --groups 2 --shared-mask --lengths 8192
     python benchmarks/attention_speed.py --tree --lengths 2048 8192
 
 One forward + backward of the attention function alone (q/k/v require grad, the loss is sum(out^2)) per point, best
@@ -95,16 +96,28 @@ def _row(length: int, times: dict[str, float], unit: float = 1.0, **extra) -> di
 
 
 def decode_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: int, batch: int, steps: int = 50,
-                 seed: int = 0, shared_mask: bool = False) -> dict:
+                 seed: int = 0, shared_mask: bool = False, groups: int = 0) -> dict:
     """One decode step (one query over `length` cached keys, no grad), `steps` times per timing: sink_flex with and
     without sinks against SDPA without (a single query sees every key: `is_causal=False`). The mask is built on every
-    call, as a model's first layer builds it; `shared_mask` builds it once, as the model's later layers share it."""
+    call, as a model's first layer builds it; `shared_mask` builds it once, as the model's later layers share it.
+    `groups`: the rows form that many groups whose first 3/4 of keys are copies of one row's (a batch of rollouts
+    after a shared prompt), and sink_flex runs inside `sink_flex.shared_prefix` (SDPA reads every copy)."""
+    import contextlib
+
     from modeling_sinkmoe import sink_flex
 
     g = torch.Generator().manual_seed(seed)
     q = torch.randn(batch, heads, 1, head_dim, generator=g)
     k, v = (torch.randn(batch, kv_heads, length, head_dim, generator=g) for _ in range(2))
     sinks, scale, gqa = torch.randn(heads, generator=g), head_dim**-0.5, heads != kv_heads
+    layout = contextlib.nullcontext()
+    if groups:
+        shared, spans = 3 * length // 4, []
+        for first in range(groups):
+            rows = torch.arange(first, batch, groups)
+            k[rows, :, :shared], v[rows, :, :shared] = k[first, :, :shared], v[first, :, :shared]
+            spans.append((rows, first, 0, shared))
+        layout = sink_flex.shared_prefix(sink_flex.SharedPrefix(tuple(spans), torch.full((batch,), shared)))
 
     def repeat(fn):
         def run():
@@ -117,7 +130,8 @@ def decode_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats:
     mask = sink_flex.to_mask(None, module, q, k, None) if shared_mask else None
 
     def ours(s_aux):
-        sink_flex.sink_flex_attention_forward(module, q, k, v, mask, scaling=scale, s_aux=s_aux)
+        with layout:
+            sink_flex.sink_flex_attention_forward(module, q, k, v, mask, scaling=scale, s_aux=s_aux)
 
     def sdpa():
         F.scaled_dot_product_attention(q, k, v, is_causal=False, scale=scale, enable_gqa=gqa)
@@ -125,7 +139,7 @@ def decode_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats:
     times = {"sdpa": _time(repeat(sdpa), repeats) / steps,
              "sink_flex_no_sinks": _time(repeat(lambda: ours(None)), repeats) / steps,
              "sink_flex_sinks": _time(repeat(lambda: ours(sinks)), repeats) / steps}
-    return _row(length, times, unit=1e3, batch=batch, shared_mask=shared_mask)
+    return _row(length, times, unit=1e3, batch=batch, shared_mask=shared_mask, groups=groups)
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -141,15 +155,21 @@ def main(argv: list[str] | None = None) -> list[dict]:
                         help="time a packed prefix-tree row of two episodes of each length (fwd+bwd) instead")
     parser.add_argument("--shared-mask", action="store_true",
                         help="with --decode: build the mask once, as a model's layers after the first share it")
+    parser.add_argument("--groups", type=int, default=0,
+                        help="with --decode: rows in this many groups sharing their first 3/4 of keys, decoded "
+                             "inside sink_flex.shared_prefix (0: none)")
     args = parser.parse_args(argv)
     if args.heads % args.kv_heads or min(args.lengths) < 1 or args.repeats < 1 or args.batch < 1:
         parser.error("heads must be a multiple of kv-heads; lengths, repeats and batch must be >= 1")
+    if args.groups and (not args.decode or args.groups < 0 or args.batch % args.groups):
+        parser.error("--groups needs --decode and must divide --batch")
     shape = f"heads {args.heads} / kv {args.kv_heads}, head_dim {args.head_dim}"
     if args.decode:
         rows = [decode_point(n, args.heads, args.kv_heads, args.head_dim, args.repeats, args.batch,
-                             shared_mask=args.shared_mask) for n in args.lengths]
+                             shared_mask=args.shared_mask, groups=args.groups) for n in args.lengths]
         print(f"{shape}, batch {args.batch}, fp32, {torch.get_num_threads()} threads; one decode step, ms "
-              f"(best of {args.repeats}; mask {'built once' if args.shared_mask else 'built every call'})")
+              f"(best of {args.repeats}; mask {'built once' if args.shared_mask else 'built every call'}"
+              f"{f'; {args.groups} groups sharing 3/4 of their keys' if args.groups else ''})")
     elif args.tree:
         rows = [tree_point(n, args.heads, args.kv_heads, args.head_dim, args.repeats) for n in args.lengths]
         print(f"{shape}, fp32, {torch.get_num_threads()} threads; fwd+bwd seconds (best of {args.repeats}); two "

@@ -71,6 +71,27 @@ def test_a_shared_decode_mask_is_built_once_and_reused(monkeypatch):
     assert len({id(m) for m in masks}) == 1 and isinstance(masks[0], sink_flex.SinkFlexMask) and row["shared_mask"]
 
 
+def test_grouped_decode_runs_the_shared_prefix_kernel_over_copied_keys(monkeypatch):
+    """`--decode --groups 2`: rows 0, 2 and 1, 3 hold copies of their group's first 3/4 of keys, and sink_flex decodes
+    them reading each group's copy once."""
+    from modeling_sinkmoe.sink_flex import attention
+
+    seen, real = [], attention.flash_shared_prefix
+
+    def spy(q, k, v, mask, layout, *rest):
+        seen.append(([(rows.tolist(), source, k0, k1) for rows, source, k0, k1 in layout.groups],
+                     bool((k[2, :, :30] == k[0, :, :30]).all()), bool((k[2, :, 30:] == k[0, :, 30:]).all())))
+        return real(q, k, v, mask, layout, *rest)
+
+    monkeypatch.setattr(attention, "flash_shared_prefix", spy)
+    (row,) = attention_speed.main(["--decode", "--shared-mask", "--lengths", "40", "--heads", "4", "--kv-heads", "2",
+                                   "--head-dim", "8", "--repeats", "1", "--batch", "4", "--groups", "2"])
+    assert len(seen) == 2 * 50 and all(s == ([([0, 2], 0, 0, 30), ([1, 3], 1, 0, 30)], True, False) for s in seen)
+    assert row["groups"] == 2 and row["sdpa"] > 0
+    with pytest.raises(SystemExit):
+        attention_speed.main(["--decode", "--batch", "3", "--groups", "2"])
+
+
 def test_tree_mode_times_a_packed_row_on_both_kernels(capsys, monkeypatch):
     """`--tree`: sink_flex sees one prefix-tree row (shared quarter once, two branches) with the kernel it picks and
     with the blockwise kernel forced; SDPA sees each episode alone."""

@@ -7,7 +7,9 @@ prompt it finds the cached tokens that are the longest prefix of it (the episode
 the snapshot of a reset prompt that several prompts of this call share) and prefills only the rest, one prompt at a
 time, so no padding enters a prompt's keys. Then the per-prompt caches are left-padded to one length and stacked,
 and one transformers `generate` call decodes all prompts together (the attention mask hides the padding, positions
-come from it), so a turn costs about as many decode steps as its longest reply, not the sum of all replies. After
+come from it), so a turn costs about as many decode steps as its longest reply, not the sum of all replies. Rows
+whose caches are copies of one shared snapshot are marked as such (`sink_flex.shared_prefix`), so that sink_flex
+reads those keys once per group at every step, not once per row; other attention implementations ignore it. After
 the call each prompt's real keys are cut back out and kept for its next turn. Caches of episodes that were not
 continued in a call are dropped; `max_cached_tokens` bounds the rest (past it, an episode is prefilled again next
 turn). With `return_logprobs`, it also returns each sampled token's logprob under the temperature-scaled logits (what

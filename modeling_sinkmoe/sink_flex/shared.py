@@ -10,7 +10,6 @@ the caller's knowledge (it copied the keys), which a model's attention call cann
 
 from __future__ import annotations
 
-import contextlib
 import threading
 from dataclasses import dataclass
 
@@ -54,16 +53,21 @@ class SharedPrefix:
         return self.own_start.shape[0]
 
 
-@contextlib.contextmanager
-def shared_prefix(layout: SharedPrefix | None):
+class shared_prefix:  # noqa: N801  (a context manager used like a function, as torch's sdpa_kernel)
     """Inside, batched decode steps of ``layout.batch_size`` rows read each group's shared keys once (CPU, fp32,
-    kernel choice ``auto``; other calls are unchanged). ``None`` is allowed and changes nothing."""
-    outer = getattr(_current, "layout", None)
-    _current.layout = layout
-    try:
-        yield layout
-    finally:
-        _current.layout = outer
+    kernel choice ``auto``; other calls are unchanged). ``None`` is allowed and changes nothing. Re-entrant, so one
+    object may serve many ``with`` blocks."""
+
+    def __init__(self, layout: SharedPrefix | None):
+        self.layout, self._outer = layout, []
+
+    def __enter__(self) -> SharedPrefix | None:
+        self._outer.append(getattr(_current, "layout", None))
+        _current.layout = self.layout
+        return self.layout
+
+    def __exit__(self, *exc) -> None:
+        _current.layout = self._outer.pop()
 
 
 def current_shared_prefix() -> SharedPrefix | None:
