@@ -16,7 +16,8 @@ get plain attention. The dispatcher picks one kernel per call (:func:`select_ker
 * ``flex``: compiled FlexAttention (:mod:`.flex_cuda`), the default on CUDA; never run uncompiled there;
 * ``blockwise``: exact row-block / key-chunk attention in plain PyTorch (:mod:`.blockwise`), on CPU what the flash
   kernel does not take (a sliding window's band, packed documents with one, unrecognized mask functions, bf16,
-  batched decode), the decode path (few queries, no grad) on CUDA; also what a dense 4D tensor mask runs on.
+  batched decode of full layers outside a shared-prefix layout), the decode path (few queries, no grad) on CUDA;
+  also what a dense 4D tensor mask runs on.
 
 Override with the env var ``SINK_FLEX_KERNEL=flex|blockwise|auto`` (wins) or a config attribute ``sink_flex_kernel``.
 

@@ -1,6 +1,7 @@
 """The fused kernels of ``sink_flex``: PyTorch's SDPA for plain causal attention over each row's real tokens, and
 PyTorch's CPU flash kernel for attention given as dense parts (:mod:`.blocks`: causal training rows, prefill after a
-cache, decode, prefix trees), merged and sink-rescaled from the kernel's own log-sum-exp.
+cache, decode, prefix trees) and for batched decode over shared prompts (:mod:`.shared`), merged and sink-rescaled
+from the kernel's own log-sum-exp.
 
 Exact, and memory linear in S. Which calls may take them is the dispatcher's decision (:mod:`.attention`); masks
 that are not a few dense parts (a sliding window's band over many queries, prefix trees with one) never reach here.
