@@ -4,8 +4,9 @@ memory. Importing it registers ``attn_implementation="sink_flex"`` (attention fu
 Layers, each importing only the ones below it: :mod:`.attention` (the dispatcher: transformers' signatures, kernel
 choice, the sink rescale) -> the kernels :mod:`.sdpa` (fused SDPA / CPU flash), :mod:`.blockwise` (CPU and decode)
 and :mod:`.flex_cuda` (the compiled FlexAttention region) -> :mod:`.checkpointing` (results kept across activation
-checkpointing's recompute), :mod:`.shared` (which rows of a batched decode share their first keys)
-and :mod:`.blocks` (block structure and the tables it is emitted as) -> :mod:`.masks` (every mask_mod, and :class:`SinkFlexMask`).
+checkpointing's recompute), :mod:`.shared` (which rows of a batched decode share their first keys) and
+:mod:`.blocks` (block structure and the tables it is emitted as) -> :mod:`.masks` (every mask_mod, and
+:class:`SinkFlexMask`).
 
 The names below are the public surface; the modules' own ``__all__`` list what a kernel-level caller may use.
 """

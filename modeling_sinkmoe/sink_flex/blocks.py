@@ -270,9 +270,9 @@ def _mask_parts(mask: SinkFlexMask) -> Parts | None:
 def same_in_every_row(parts: Parts | None, batch_size: int) -> Parts | None:
     """``parts`` as one part over every row when each row has the same queries and key spans (a batched decode step
     of a sliding layer: every row's window is the same last keys), else None."""
-    if not parts or parts[0][0] == _EVERY_ROW:
-        return parts if parts and len(parts) == 1 else None
-    if len(parts) != batch_size or any(part[1:] != parts[0][1:] for part in parts):
+    if parts and len(parts) == 1 and parts[0][0] == _EVERY_ROW:  # no padding: already one part
+        return parts
+    if not parts or len(parts) != batch_size or any(part[1:] != parts[0][1:] for part in parts):
         return None
     return [(_EVERY_ROW, *parts[0][1:])]
 

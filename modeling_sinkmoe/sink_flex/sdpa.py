@@ -131,18 +131,7 @@ def flash_shared_prefix(query, key, value, mask: SinkFlexMask, layout: SharedPre
     rows_total, heads, q_len, dim = query.shape
     out = query.new_empty(rows_total, heads, q_len, value.shape[-1])
     lse = query.new_empty(rows_total, heads, q_len)
-    for rows in _own_key_buckets(layout):
-        own_start = layout.own_start if rows is None else layout.own_start[rows]
-        first = int(own_start.min())
-        keys = torch.arange(first, key.shape[2], device=query.device)
-        batch = torch.arange(rows_total, device=query.device)[:, None, None]
-        head = torch.zeros((), dtype=torch.long, device=query.device)
-        visible = mask.mask_mod(batch, head, torch.arange(q_len, device=query.device)[None, :, None],
-                                keys[None, None, :])
-        visible = _take(torch.broadcast_to(visible, (rows_total, q_len, keys.shape[0])), rows)
-        visible = visible & (keys[None, None, :] >= own_start.to(query.device)[:, None, None])
-        bias = query.new_zeros(visible.shape[0], 1, q_len, keys.shape[0]).masked_fill_(~visible[:, None],
-                                                                                      float("-inf"))
+    for rows, first, bias in _own_key_biases(mask, layout, query.device):
         own, own_lse = _flash(_take(query, rows), _take(key[:, :, first:], rows), _take(value[:, :, first:], rows),
                               0.0, False, attn_mask=bias, scale=scale)
         if rows is None:
@@ -156,8 +145,9 @@ def flash_shared_prefix(query, key, value, mask: SinkFlexMask, layout: SharedPre
                                     0.0, False, scale=scale)
         shared = shared.reshape(heads, n, q_len, -1).transpose(0, 1)
         shared_lse = shared_lse.reshape(heads, n, q_len).transpose(0, 1)
-        total = torch.logaddexp(lse[rows], shared_lse)
-        out[rows] = (lse[rows] - total).exp_().unsqueeze(-1) * out[rows] + (shared_lse - total).exp_().unsqueeze(
+        own_lse = lse[rows]
+        total = torch.logaddexp(own_lse, shared_lse)
+        out[rows] = (own_lse - total).exp_().unsqueeze(-1) * out[rows] + (shared_lse - total).exp_().unsqueeze(
             -1) * shared
         lse[rows] = total
     if sinks is None:
@@ -165,20 +155,32 @@ def flash_shared_prefix(query, key, value, mask: SinkFlexMask, layout: SharedPre
     return out.mul_(torch.sigmoid(lse - sinks[:, None]).unsqueeze(-1))
 
 
+def _own_key_biases(mask: SinkFlexMask, layout: SharedPrefix, device) -> list:
+    """Per bucket of rows (:attr:`.shared.SharedPrefix.own_key_buckets`): ``(rows, first key, additive mask)`` of
+    the call over their own keys. Built once per mask and layout: a model's full layers share both."""
+    cached = mask.cache.get("shared_prefix")
+    if cached is not None and cached[0] is layout:
+        return cached[1]
+    keys_total = mask.kv_len
+    batch = torch.arange(mask.batch_size, device=device)[:, None, None]
+    head = torch.zeros((), dtype=torch.long, device=device)
+    queries = torch.arange(mask.q_len, device=device)[None, :, None]
+    biases = []
+    for rows in layout.own_key_buckets:
+        own_start = layout.own_start if rows is None else layout.own_start[rows]
+        first = int(own_start.min())
+        keys = torch.arange(first, keys_total, device=device)
+        visible = torch.broadcast_to(mask.mask_mod(batch, head, queries, keys[None, None, :]),
+                                     (mask.batch_size, mask.q_len, keys.shape[0]))
+        visible = _take(visible, rows) & (keys[None, None, :] >= own_start.to(device)[:, None, None])
+        bias = torch.zeros(visible.shape[0], 1, mask.q_len, keys.shape[0], device=device)
+        biases.append((rows, first, bias.masked_fill_(~visible[:, None], float("-inf"))))
+    mask.cache["shared_prefix"] = layout, biases
+    return biases
+
+
 def _take(t: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
     return t if rows is None else t[rows]
-
-
-def _own_key_buckets(layout: SharedPrefix) -> list[torch.Tensor | None]:
-    """Rows whose own keys one call covers: all (None) when every row is in a group, else those in groups and the
-    rest."""
-    grouped = torch.zeros(layout.batch_size, dtype=torch.bool)
-    for rows, *_ in layout.groups:
-        grouped[rows.cpu()] = True
-    if bool(grouped.all()):
-        return [None]
-    return [rows.to(layout.own_start.device) for rows in (grouped.nonzero()[:, 0], (~grouped).nonzero()[:, 0])
-            if rows.numel()]
 
 
 def sdpa_causal(query, key, value, parts: Parts, scale: float) -> torch.Tensor:

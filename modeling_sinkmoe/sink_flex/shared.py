@@ -10,6 +10,7 @@ the caller's knowledge (it copied the keys), which a model's attention call cann
 
 from __future__ import annotations
 
+import functools
 import threading
 from dataclasses import dataclass
 
@@ -51,6 +52,18 @@ class SharedPrefix:
     @property
     def batch_size(self) -> int:
         return self.own_start.shape[0]
+
+    @functools.cached_property
+    def own_key_buckets(self) -> list[torch.Tensor | None]:
+        """Rows whose own keys one attention call covers: all (None) when every row is in a group, else the rows in
+        groups and the rest (a row in no group would otherwise widen every row's span to its first real key)."""
+        grouped = torch.zeros(self.batch_size, dtype=torch.bool)
+        for rows, *_ in self.groups:
+            grouped[rows.cpu()] = True
+        if bool(grouped.all()):
+            return [None]
+        return [rows.to(self.own_start.device) for rows in (grouped.nonzero()[:, 0], (~grouped).nonzero()[:, 0])
+                if rows.numel()]
 
 
 class shared_prefix:  # noqa: N801  (a context manager used like a function, as torch's sdpa_kernel)
