@@ -5,6 +5,8 @@ Logits are sharpened (LM head x 20) so greedy decoding of a random tiny model ha
 """
 
 import contextlib
+import itertools
+import random
 from unittest import mock
 
 import pytest
@@ -45,12 +47,12 @@ def test_greedy_tokens_equal_generation_from_scratch(arch, attn, tiny_checkpoint
     shared_reads, real = [], attention.flash_shared_prefix
     for turn in range(3):
         with mock.patch.object(attention, "flash_shared_prefix",
-                               lambda *a: shared_reads.append(a[4].groups[0][0].tolist()) or real(*a)):
+                               lambda *a: shared_reads.append([len(g[0]) for g in a[4].groups]) or real(*a)):
             got, _ = generate(prompts)
         assert got == [reference(model, config, p) for p in prompts], (arch, attn, turn)
-        # sink_flex decodes the group's rows reading their shared reset prompt once, on every turn (the episodes'
-        # caches stay copies of it); other attention implementations never see the layout
-        assert shared_reads == ([[0, 1]] * len(shared_reads) if attn == "sink_flex" else []), (attn, turn)
+        # sink_flex decodes the group's two rows reading their shared reset prompt once, on every turn (the
+        # episodes' caches stay copies of it); other attention implementations never see the layout
+        assert shared_reads == ([[2]] * len(shared_reads) if attn == "sink_flex" else []), (attn, turn)
         assert bool(shared_reads) == (attn == "sink_flex")
         shared_reads.clear()
         observations = [torch.randint(5, 900, (20 + 5 * i,)).tolist() for i in range(3)]
@@ -178,3 +180,71 @@ def test_one_batched_decode_per_turn_and_rows_that_stop_early_keep_their_own_key
             assert len(got[0]) == 2 < min(len(got[1]), len(got[2]))
         assert got == [reference(model, config, p) for p in prompts], turn
         prompts = [p + r + torch.randint(5, 900, (7 + 3 * i,)).tolist() for i, (p, r) in enumerate(zip(prompts, got, strict=True))]
+
+
+def test_prefill_runs_are_the_cheapest_split_of_the_sorted_rows():
+    """Against brute force over every split of the rows into contiguous runs."""
+    from trainer.cached_generate import _prefill_runs
+
+    def cost(runs, gaps, call):
+        return sum(call + (r1 - r0) * gaps[r0] for r0, r1 in runs if gaps[r0])
+
+    def splits(n):  # every split of range(n) into contiguous runs
+        for cuts in itertools.product([False, True], repeat=n - 1):
+            edges = [0, *[i + 1 for i, c in enumerate(cuts) if c], n]
+            yield list(itertools.pairwise(edges))
+
+    rng = random.Random(0)
+    for _ in range(60):
+        n, call = rng.randint(1, 7), rng.choice([0, 1, 64, 500])
+        gaps = sorted((rng.choice([0, rng.randint(1, 400)]) for _ in range(n)), reverse=True)
+        runs = _prefill_runs(gaps, call)
+        assert [r for run in runs for r in range(*run)] == list(range(n))  # every row once, in order
+        assert cost(runs, gaps, call) == min(cost(s, gaps, call) for s in splits(n)), (gaps, call, runs)
+    assert _prefill_runs([300, 290, 20, 18, 0, 0], 64) == [(0, 2), (2, 4), (4, 6)]
+
+
+def test_a_turn_prefills_its_rows_in_one_batched_forward(tiny_checkpoint):
+    """Rows lacking different numbers of tokens line up in one forward (the shorter re-read cached tokens): greedy
+    tokens still equal each prompt generated alone, and the turn's prefill is one forward over all rows."""
+    model = sharp_model(tiny_checkpoint(), "sink_flex")
+    config = GenerationConfig(do_sample=False, max_new_tokens=6, eos_token_id=[EOS], pad_token_id=0)
+    generate = CachedGenerate(lambda: contextlib.nullcontext(model), config, [EOS])
+    torch.manual_seed(4)
+    prompts = [torch.randint(5, 900, (n,)).tolist() for n in (130, 100, 160)]
+    got, _ = generate(prompts)
+    forwards = []  # the token shape of every forward, as the embedding sees it
+    model.get_input_embeddings().register_forward_hook(lambda module, args, out: forwards.append(args[0].shape))
+    for turn in range(2):
+        prompts = [p + r + torch.randint(5, 900, (9 + 6 * i,)).tolist()
+                   for i, (p, r) in enumerate(zip(prompts, got, strict=True))]
+        forwards.clear()
+        got, _ = generate(prompts)
+        # each row lacks its observation's tokens (its last reply token was cached as the decode fed it)
+        assert [tuple(s) for s in forwards if s[1] > 1] == [(3, 21)], turn
+        assert got == [reference(model, config, p) for p in prompts], turn
+
+
+def test_a_row_that_rereads_part_of_its_shared_prompt_leaves_its_group(tiny_checkpoint):
+    """Three episodes of one reset prompt; next turn one lacks 5 tokens and two lack 150, prefilled in one run (a
+    forward priced at any number of tokens), so the first re-reads 145 tokens of its copy of the prompt. Its keys
+    there are recomputed, no longer copies bit for bit: the decode groups only the other two, and every row's
+    greedy tokens still equal generation from scratch."""
+    from modeling_sinkmoe.sink_flex import attention
+
+    model = sharp_model(tiny_checkpoint(), "sink_flex")
+    config = GenerationConfig(do_sample=False, max_new_tokens=6, eos_token_id=[EOS], pad_token_id=0)
+    generate = CachedGenerate(lambda: contextlib.nullcontext(model), config, [EOS])
+    generate.PREFILL_CALL_TOKENS = 10**6
+    torch.manual_seed(6)
+    reset = torch.randint(5, 900, (200,)).tolist()
+    prompts, groups, real = [reset] * 3, [], attention.flash_shared_prefix
+    for turn in range(2):
+        with mock.patch.object(attention, "flash_shared_prefix",
+                               lambda *a: groups.append([len(g[0]) for g in a[4].groups]) or real(*a)):
+            got, _ = generate(prompts)
+        assert got == [reference(model, config, p) for p in prompts], turn
+        assert groups and all(g == [3 - turn] for g in groups), (turn, groups)
+        groups.clear()
+        prompts = [p + r + torch.randint(5, 900, (n,)).tolist()
+                   for p, r, n in zip(prompts, got, (5, 150, 150), strict=True)]

@@ -1,19 +1,21 @@
 """Generation that keeps each episode's KV cache across turns, computes a group's shared prompt once, and decodes
 every prompt of a turn in one batch.
 
-TRL's HF generate path re-reads every episode from its first token on every turn; with tau2's 7K-token policy
-prompt that prefill is nearly all of a CPU rollout. `CachedGenerate` is a `GenerateFn` for the rollout worker. Per
-prompt it finds the cached tokens that are the longest prefix of it (the episode's own cache from its last turn, or
-the snapshot of a reset prompt that several prompts of this call share) and prefills only the rest, one prompt at a
-time, so no padding enters a prompt's keys. Then the per-prompt caches are left-padded to one length and stacked,
-and one transformers `generate` call decodes all prompts together (the attention mask hides the padding, positions
-come from it), so a turn costs about as many decode steps as its longest reply, not the sum of all replies. Rows
-whose caches are copies of one shared snapshot are marked as such (`sink_flex.shared_prefix`), so that sink_flex
-reads those keys once per group at every step, not once per row; other attention implementations ignore it. After
-the call each prompt's real keys are cut back out and kept for its next turn. Caches of episodes that were not
-continued in a call are dropped; `max_cached_tokens` bounds the rest (past it, an episode is prefilled again next
-turn). With `return_logprobs`, it also returns each sampled token's logprob under the temperature-scaled logits (what
-TRL's training forward computes), so rollout and training numerics can be compared.
+TRL's HF generate path re-reads every episode from its first token on every turn; with tau2's 7K-token policy prompt
+that prefill is nearly all of a CPU rollout. `CachedGenerate` is a `GenerateFn` for the rollout worker. Per prompt
+it finds the cached tokens that are the longest prefix of it (the episode's own cache from its last turn, or the
+snapshot of a reset prompt that several prompts of this call share; a prompt nothing covers is prefilled alone). The
+caches are copied, left-padded, into one batch cache, and the tokens each prompt lacks are prefilled there in a few
+batched forwards, rows lacking similar numbers of tokens together: a row that lacks fewer re-reads its last cached
+tokens to line up, so padding only ever precedes a row's keys. Then one transformers `generate` call decodes all
+prompts together (the attention mask hides the padding, positions come from it), so a turn costs about as many
+decode steps as its longest reply, not the sum of all replies. Rows whose caches are copies of one shared snapshot
+are marked as such (`sink_flex.shared_prefix`), so that sink_flex reads those keys once per group at every step, not
+once per row; other attention implementations ignore it. After the call each prompt's real keys are cut back out and
+kept for its next turn. Caches of episodes that were not continued in a call are dropped; `max_cached_tokens` bounds
+the rest (past it, an episode is prefilled again next turn). With `return_logprobs`, it also returns each sampled
+token's logprob under the temperature-scaled logits (what TRL's training forward computes), so rollout and training
+numerics can be compared.
 
 Caches here are plain `DynamicCache` layers on every layer, sliding ones included (their masks still bound the
 attention): a sliding-window layer forgets the keys that a row which finished early would need next turn. It is for
@@ -129,9 +131,17 @@ class CachedGenerate:
         with self.model_context() as model, torch.no_grad():
             shared = self._shared_snapshots(model, prompts)
             bases = [self._longest_prefix(p, shared) or self._longest_prefix(p, self.entries) for p in prompts]
-            kvs = [self._prefill(model, p, base) for p, base in zip(prompts, bases, strict=True)]
-            sources = [None if base is None else base.source for base in bases]
-            replies, logprobs, kvs = self._decode(model, prompts, kvs, sources)
+            # a prompt no cache covers is prefilled alone (its thousands of tokens would pad everyone else's)
+            bases = [base or (None if len(p) < 2 else _Entry(p[:-1], self._prefill(model, p)))
+                     for p, base in zip(prompts, bases, strict=True)]
+            # rows sorted by the tokens they lack, so that the prefill runs below are contiguous rows
+            order = sorted(range(len(prompts)), key=lambda i: len(bases[i].ids) - len(prompts[i]) if bases[i] else 0)
+            sorted_prompts = [prompts[i] for i in order]
+            stacked, pads, sources = self._stack(model, sorted_prompts, [bases[i] for i in order])
+            replies, logprobs, kvs = self._decode(model, sorted_prompts, stacked, pads, sources)
+        unsort = sorted(range(len(order)), key=order.__getitem__)
+        replies, kvs, sources = ([xs[j] for j in unsort] for xs in (replies, kvs, sources))
+        logprobs = [logprobs[j] for j in unsort] if self.return_logprobs else None
         kept, total = [], 0
         for prompt, reply, kv, source in zip(prompts, replies, kvs, sources, strict=True):
             ids = (prompt + reply)[:-1]  # generate never feeds its last sampled token
@@ -139,41 +149,85 @@ class CachedGenerate:
                 kept.append(_Entry(ids, kv, source))
                 total += len(ids)
         self.entries = kept  # episodes that ended (not continued in this call) give their caches back
-        return replies, (logprobs if self.return_logprobs else None)
+        return replies, logprobs
 
-    def _prefill(self, model, prompt: list[int], base: _Entry | None) -> KV | None:
-        """Keys and values of `prompt[:-1]`, extending `base` (left as it is) by the tokens it lacks."""
-        start = 0 if base is None else len(base.ids)
-        suffix = prompt[start:-1]
-        if not suffix:
-            return None if base is None else base.kv
-        # A copy (bases are shared), with room for the suffix so that it is copied once.
-        cache = _cache(0, None) if base is None else _cache(len(suffix), base.kv)
+    def _prefill(self, model, prompt: list[int]) -> KV:
+        """Keys and values of `prompt[:-1]`, from scratch, alone (no padding)."""
+        cache = _cache(0)
         device = next(model.parameters()).device
-        model(input_ids=torch.tensor([suffix], device=device), cache=cache, use_cache=True,
-              position_ids=torch.arange(start, len(prompt) - 1, device=device)[None], **self._one_logit(model))
-        self.processed_tokens += len(suffix)
+        model(input_ids=torch.tensor([prompt[:-1]], device=device), cache=cache, use_cache=True,
+              **self._one_logit(model))
+        self.processed_tokens += len(prompt) - 1
         return [(layer.keys, layer.values) for layer in cache.layers]
 
-    def _decode(self, model, prompts: list[list[int]], kvs: list[KV | None], sources: list[tuple[int, int] | None]):
-        """One `generate` over all prompts on their stacked, left-padded caches; each row's caches cut back out.
-        Rows whose caches start with copies of one snapshot are told to the attention (`sink_flex.shared_prefix`),
-        which then reads those keys once per group instead of once per row."""
-        device = next(model.parameters()).device
+    def _stack(self, model, prompts: list[list[int]], bases: list[_Entry | None]):
+        """One left-padded batch cache of every prompt but its last token, in `prompts`' order (sorted by the
+        tokens each lacks, most first), with room for the replies.
+
+        Each prompt's cached tokens are copied in, and the tokens they lack are prefilled in the batch cache itself,
+        a run of rows per forward (`_prefill_runs`). The rows of a run line up their last S tokens (S its longest
+        gap): a row that lacks fewer re-reads some of its cached tokens instead of padding them, so that padding
+        only ever precedes a row's keys. Returns (cache, left pads, sources: where a row's first keys came from).
+        """
         cached = [len(p) - 1 for p in prompts]
         width = max(cached)
         pads = [width - n for n in cached]
+        gaps = [n - (len(base.ids) if base else 0) for n, base in zip(cached, bases, strict=True)]
         reserve = self.generation_config.max_new_tokens or 0
+        like = next((base.kv for base in bases if base is not None), None)
+        buffers = [tuple(t.new_zeros(len(prompts), t.shape[1], width + reserve, t.shape[3]) for t in layer)
+                   for layer in like or []]  # rows without a cache (one-token prompts) are all padding
+        sources = []
+        for r0, r1 in _prefill_runs(gaps, self.PREFILL_CALL_TOKENS):
+            run = max(gaps[r0:r1])  # queries of this run: the last `run` slots before `width`
+            for i in range(r0, r1):
+                keep, base = max(cached[i] - run, 0), bases[i]
+                for (keys, values), (k, v) in zip(buffers, base.kv if keep else [], strict=bool(keep)):
+                    keys[i, :, pads[i] : pads[i] + keep] = k[0, :, :keep]
+                    values[i, :, pads[i] : pads[i] + keep] = v[0, :, :keep]
+                # a row re-reading part of a shared snapshot's copy no longer holds it bit for bit
+                sources.append(base.source if base and base.source and base.source[1] <= keep else None)
+            if run:
+                self._prefill_run(model, prompts[r0:r1], cached[r0:r1], pads[r0:r1], run,
+                                  [(k[r0:r1], v[r0:r1]) for k, v in buffers], width)
         stacked = _cache(reserve)
-        like = next((kv for kv in kvs if kv is not None), None)
-        for layer, (k, v) in enumerate(like or []):  # rows without a cache (one-token prompts) are all padding
-            keys, values = (t.new_zeros(len(prompts), t.shape[1], width + reserve, t.shape[3]) for t in (k, v))
-            for i, (kv, pad) in enumerate(zip(kvs, pads, strict=True)):
-                if kv is not None:
-                    keys[i, :, pad:width], values[i, :, pad:width] = kv[layer][0][0], kv[layer][1][0]
-            stacked.layers.append(_GrowingLayer.holding(keys, values, width, reserve))
+        stacked.layers += [_GrowingLayer.holding(k, v, width, reserve) for k, v in buffers]
+        return stacked, pads, sources
+
+    # A forward's fixed cost in prefilled row-tokens (`_prefill_runs`): the warm start at 8K cached keys took
+    # 2.7-5.4 ms for a one-token forward of 1-8 rows and about 0.05 ms more per row and token.
+    PREFILL_CALL_TOKENS = 64
+
+    def _prefill_run(self, model, prompts, cached, pads, run: int, buffers: KV, width: int) -> None:
+        """Prefill slots `[width - run, width)` of these rows, writing their keys into `buffers` (views of the batch
+        cache's rows) in place."""
+        device = next(model.parameters()).device
+        pad_id = self._pad_id()
+        ids = np.full((len(prompts), run), pad_id, dtype=np.int64)
+        for row, (prompt, n) in enumerate(zip(prompts, cached, strict=True)):
+            tokens = prompt[max(n - run, 0) : n]
+            ids[row, run - len(tokens) :] = tokens
+        starts = torch.tensor([n - run for n in cached])
+        position_ids = (starts[:, None] + torch.arange(run)[None]).clamp_(min=0).to(device)
+        attention_mask = (torch.arange(width)[None] >= torch.tensor(pads)[:, None]).long().to(device)
+        cache = _cache(0)
+        cache.layers += [_GrowingLayer.holding(k, v, width - run, 0) for k, v in buffers]
+        model(input_ids=torch.from_numpy(ids).to(device), attention_mask=attention_mask, cache=cache,
+              use_cache=True, position_ids=position_ids, **self._one_logit(model))
+        self.processed_tokens += sum(min(run, n) for n in cached)
+
+    def _pad_id(self) -> int:
         pad_id = self.generation_config.pad_token_id
-        pad_id = self.eos_token_ids[0] if pad_id is None else pad_id
+        return self.eos_token_ids[0] if pad_id is None else pad_id
+
+    def _decode(self, model, prompts: list[list[int]], stacked: DynamicCache, pads: list[int],
+                sources: list[tuple[int, int] | None]):
+        """One `generate` over all prompts on their stacked cache (`_stack`); each row's caches cut back out.
+        Rows whose caches start with copies of one snapshot are told to the attention (`sink_flex.shared_prefix`),
+        which then reads those keys once per group instead of once per row."""
+        device = next(model.parameters()).device
+        width = max(len(p) for p in prompts) - 1
+        pad_id = self._pad_id()
         # filled through numpy: torch.tensor on a batch of 8K-token lists took 0.3 s a call
         ids = np.full((len(prompts), width + 1), pad_id, dtype=np.int64)
         for row, (prompt, pad) in enumerate(zip(prompts, pads, strict=True)):
@@ -211,7 +265,7 @@ class CachedGenerate:
         for prompt, n in counts.items():
             if n >= 2 and len(prompt) >= 2:
                 source = (next(self._snapshot_ids), len(prompt) - 1)
-                snapshots.append(_Entry(list(prompt[:-1]), self._prefill(model, list(prompt), None), source))
+                snapshots.append(_Entry(list(prompt[:-1]), self._prefill(model, list(prompt)), source))
         return snapshots
 
     @staticmethod
@@ -231,6 +285,24 @@ class CachedGenerate:
                     and prompt[:n] == e.ids):
                 best = e
         return best
+
+
+def _prefill_runs(gaps: list[int], call_tokens: int) -> list[tuple[int, int]]:
+    """Rows `[r0, r1)` to prefill in one forward each, given the tokens each row lacks (sorted, most first), for the
+    fewest tokens read: a forward costs `call_tokens` plus its rows times its longest gap, as a row that lacks fewer
+    re-reads cached tokens to line up with the longest. Rows lacking nothing form the last run (no forward)."""
+    n = len(gaps)
+    cost, cut = [0] + [float("inf")] * n, [0] * (n + 1)
+    for r1 in range(1, n + 1):  # cost[r1]: the best split of the first r1 rows, its last run starting at cut[r1]
+        for r0 in range(r1):
+            c = cost[r0] + (call_tokens + (r1 - r0) * gaps[r0] if gaps[r0] else 0)
+            if c < cost[r1]:
+                cost[r1], cut[r1] = c, r0
+    runs, r1 = [], n
+    while r1:
+        runs.append((cut[r1], r1))
+        r1 = cut[r1]
+    return runs[::-1]
 
 
 def _layout(sources: list[tuple[int, int] | None], pads: list[int], device) -> SharedPrefix | None:
