@@ -243,10 +243,8 @@ TEMPLATES = {  # name: (TRL's template, special tokens it needs, end-of-turn tok
 }
 
 
-@pytest.mark.parametrize("family", sorted(TEMPLATES))
-def test_other_template_families(tokenizer, tmp_path, family):
-    """Tool-call parsing and observation suffixes with TRL's Qwen3, gpt-oss and Llama 3.1 templates (gpt-oss closes
-    earlier turns with <|end|> where the policy samples <|return|>; the sampled token stays)."""
+def family_episode(tokenizer, tmp_path, family):
+    """One scripted episode (a tool call, then two text replies) rendered with a template family's TRL template."""
     import copy
 
     import trl.chat_template_utils as ctu
@@ -259,15 +257,40 @@ def test_other_template_families(tokenizer, tmp_path, family):
     args = MultiTurnGRPOConfig(output_dir=str(tmp_path), report_to=[], use_cpu=True, per_device_train_batch_size=2,
                                num_generations=2, max_new_tokens_per_turn=64)
     policy = ScriptedPolicy(tok, [call, text, text])
-    worker = RolloutWorker(DualControlEnv, ChatRenderer(tok, tok.convert_tokens_to_ids(ends)), policy,
-                           args.rollout_budget)
+    renderer = ChatRenderer(tok, tok.convert_tokens_to_ids(ends))
+    worker = RolloutWorker(DualControlEnv, renderer, policy, args.rollout_budget)
     (e,) = worker.run([{"task_id": "t"}])
+    return e, tok, renderer, policy
+
+
+@pytest.mark.parametrize("family", sorted(TEMPLATES))
+def test_other_template_families(tokenizer, tmp_path, family):
+    """Tool-call parsing and observation suffixes with TRL's Qwen3, gpt-oss and Llama 3.1 templates (gpt-oss closes
+    earlier turns with <|end|> where the policy samples <|return|>; the sampled token stays)."""
+    e, tok, _, policy = family_episode(tokenizer, tmp_path, family)
     assert (e.reason, e.turns, e.error) == ("complete", 3, None)
     assert e.messages[2]["tool_calls"][0]["function"] == {"name": "lookup", "arguments": {"query": "capital"}}
     assert e.messages[4]["content"] == "The answer is 42."
     assert [t for t, m in zip(e.completion_ids, e.env_mask, strict=True) if m] == sum(policy.replies, [])
     context = tok.decode([t for t, m in zip(e.completion_ids, e.env_mask, strict=True) if not m])
     assert "42" in context and "And then? (1)" in context
+
+
+@pytest.mark.parametrize("family", sorted(TEMPLATES))
+def test_replies_parse_as_with_the_whole_episode_as_prefix(tokenizer, tmp_path, family):
+    """The renderer hands the parser only the prefix's open turn; every sampled turn parses as TRL's parser does
+    given the whole episode before it."""
+    from trl.chat_template_utils import parse_response
+
+    e, tok, renderer, _ = family_episode(tokenizer, tmp_path, family)
+    tokens, sampled = e.token_ids, [0] * len(e.prompt_ids) + e.env_mask
+    starts = [i for i, m in enumerate(sampled) if m and not sampled[i - 1]]
+    assert len(starts) == 3
+    for start in starts:
+        end = next((i for i in range(start, len(tokens)) if not sampled[i]), len(tokens))
+        ids, prefix = tokens[start:end], tokens[:start]
+        assert renderer.parse(ids, prefix, e.tools) == {
+            "role": "assistant", **parse_response(tok, ids, prefix=prefix, tools=e.tools or None)}, (family, start)
 
 
 def test_sampling_logprobs_line_up_with_the_tokens(tokenizer, tmp_path):
@@ -302,3 +325,27 @@ def test_a_tau2_env_ends_an_episode_at_the_budgets_turn_limit_and_grades_it(toke
                                           budget)
     assert not solved and (e.reason, e.turns, e.task_reward) == ("max_turns", 3, 0.0)
     assert 0.0 < e.reward < 0.5 and e.info["gold_actions_matched"] >= 1
+
+
+def test_a_reply_in_a_think_block_the_prompt_opened_parses_as_with_the_whole_prompt(tokenizer):
+    """TRL's Qwen3.5 thinking template opens `<think>` in the generation prompt, so the parser needs the prefix to
+    find the reasoning: the open turn alone gives what the whole multi-turn prompt gives."""
+    import copy
+
+    import trl.chat_template_utils as ctu
+    from trl.chat_template_utils import parse_response
+
+    tok = copy.deepcopy(tokenizer)
+    tok.chat_template, tok.response_template = ctu.qwen3_5_think_chat_template, None
+    renderer = ChatRenderer(tok, tok.convert_tokens_to_ids(["<|im_end|>"]))
+    tools = [{"type": "function", "function": {"name": "lookup", "description": "Look a query up.", "parameters": {
+        "type": "object", "properties": {"query": {"type": "string"}}, "required": ["query"]}}}]
+    history = [{"role": "user", "content": "What is the capital?"},
+               {"role": "assistant", "content": "Paris, I think."}, {"role": "user", "content": "Check it."}]
+    prefix = renderer.prompt_ids(history, tools)
+    for reply in ("I should look.\n</think>\n\n<tool_call>\n<function=lookup>\n<parameter=query>\ncapital\n"
+                  "</parameter>\n</function>\n</tool_call><|im_end|>", "Sure.\n</think>\n\nIt is Paris.<|im_end|>"):
+        ids = tok(reply)["input_ids"]
+        whole = {"role": "assistant", **parse_response(tok, ids, prefix=prefix, tools=tools)}
+        assert whole["reasoning_content"] in ("I should look.", "Sure.")
+        assert renderer.parse(ids, prefix, tools) == whole
