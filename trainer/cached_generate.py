@@ -90,17 +90,20 @@ class _GrowingLayer(DynamicLayer):
         return buffer
 
 
-def _cache(reserve: int = 0, kv: KV | None = None) -> DynamicCache:
-    """A cache of growing layers, optionally holding `kv` (copied, so the source is never written)."""
+def _cache(reserve: int = 0, buffers: KV = (), n: int = 0) -> DynamicCache:
+    """A cache of growing layers; with `buffers`, layer i holds the first `n` slots of `buffers[i]` (no copy)."""
     cache = DynamicCache()
     cache.layer_class_to_replicate = functools.partial(_GrowingLayer, reserve)
-    for layer, (k, v) in enumerate(kv or []):
-        cache.update(k, v, layer)
+    cache.layers += [_GrowingLayer.holding(k, v, n, reserve) for k, v in buffers]
     return cache
 
 
 class CachedGenerate:
     """`__call__(prompts) -> (sampled ids per prompt, logprobs or None)`; `model_context()` yields the model."""
+
+    # A forward's fixed cost in prefilled row-tokens (`_prefill_runs`): the warm start at 8K cached keys took
+    # 2.7-5.4 ms for a one-token forward of 1-8 rows and about 0.05 ms more per row and token.
+    PREFILL_CALL_TOKENS = 64
 
     def __init__(self, model_context, generation_config, eos_token_ids: list[int], max_cached_tokens: int = 1 << 20,
                  batched=None, min_prompt_tokens: int = 0, return_logprobs: bool = False):
@@ -182,38 +185,30 @@ class CachedGenerate:
             run = max(gaps[r0:r1])  # queries of this run: the last `run` slots before `width`
             for i in range(r0, r1):
                 keep, base = max(cached[i] - run, 0), bases[i]
-                for (keys, values), (k, v) in zip(buffers, base.kv if keep else [], strict=bool(keep)):
-                    keys[i, :, pads[i] : pads[i] + keep] = k[0, :, :keep]
-                    values[i, :, pads[i] : pads[i] + keep] = v[0, :, :keep]
+                if keep:
+                    for (keys, values), (k, v) in zip(buffers, base.kv, strict=True):
+                        keys[i, :, pads[i] : pads[i] + keep] = k[0, :, :keep]
+                        values[i, :, pads[i] : pads[i] + keep] = v[0, :, :keep]
                 # a row re-reading part of a shared snapshot's copy no longer holds it bit for bit
                 sources.append(base.source if base and base.source and base.source[1] <= keep else None)
             if run:
-                self._prefill_run(model, prompts[r0:r1], cached[r0:r1], pads[r0:r1], run,
-                                  [(k[r0:r1], v[r0:r1]) for k, v in buffers], width)
-        stacked = _cache(reserve)
-        stacked.layers += [_GrowingLayer.holding(k, v, width, reserve) for k, v in buffers]
-        return stacked, pads, sources
+                self._prefill_run(model, prompts[r0:r1], run, [(k[r0:r1], v[r0:r1]) for k, v in buffers], width)
+        return _cache(reserve, buffers, width), pads, sources
 
-    # A forward's fixed cost in prefilled row-tokens (`_prefill_runs`): the warm start at 8K cached keys took
-    # 2.7-5.4 ms for a one-token forward of 1-8 rows and about 0.05 ms more per row and token.
-    PREFILL_CALL_TOKENS = 64
-
-    def _prefill_run(self, model, prompts, cached, pads, run: int, buffers: KV, width: int) -> None:
-        """Prefill slots `[width - run, width)` of these rows, writing their keys into `buffers` (views of the batch
-        cache's rows) in place."""
+    def _prefill_run(self, model, prompts: list[list[int]], run: int, buffers: KV, width: int) -> None:
+        """Prefill slots `[width - run, width)` of these rows (each left-padded to `width` cached tokens), writing
+        their keys into `buffers` (views of the batch cache's rows) in place."""
         device = next(model.parameters()).device
-        pad_id = self._pad_id()
-        ids = np.full((len(prompts), run), pad_id, dtype=np.int64)
+        cached = [len(p) - 1 for p in prompts]
+        ids = np.full((len(prompts), run), self._pad_id(), dtype=np.int64)
         for row, (prompt, n) in enumerate(zip(prompts, cached, strict=True)):
             tokens = prompt[max(n - run, 0) : n]
             ids[row, run - len(tokens) :] = tokens
         starts = torch.tensor([n - run for n in cached])
         position_ids = (starts[:, None] + torch.arange(run)[None]).clamp_(min=0).to(device)
-        attention_mask = (torch.arange(width)[None] >= torch.tensor(pads)[:, None]).long().to(device)
-        cache = _cache(0)
-        cache.layers += [_GrowingLayer.holding(k, v, width - run, 0) for k, v in buffers]
-        model(input_ids=torch.from_numpy(ids).to(device), attention_mask=attention_mask, cache=cache,
-              use_cache=True, position_ids=position_ids, **self._one_logit(model))
+        attention_mask = (torch.arange(width)[None] >= width - torch.tensor(cached)[:, None]).long().to(device)
+        model(input_ids=torch.from_numpy(ids).to(device), attention_mask=attention_mask, position_ids=position_ids,
+              cache=_cache(0, buffers, width - run), use_cache=True, **self._one_logit(model))
         self.processed_tokens += sum(min(run, n) for n in cached)
 
     def _pad_id(self) -> int:
