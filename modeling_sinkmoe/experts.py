@@ -4,9 +4,10 @@ recomputed in backward instead of saved.
 A routed-expert layer saves, per token and top-k slot, the gathered hidden state, the gate/up projection, every step of
 the (clamped) SwiGLU and the down projection: at 8K tokens in gpt-oss-small that is ~176 MB a layer, more than its
 attention. This implementation saves only the layer's inputs and runs the experts' forward once more in backward
-(`torch.utils.checkpoint`, non-reentrant). It is registered in transformers' ExpertsInterface, so it serves any model
-whose experts class uses `@use_experts_implementation` (gpt-oss, Qwen3-MoE, Mixtral, SinkMoe); with no gradient
-it is plain `grouped_mm`. Expert parallelism is left to `grouped_mm` itself.
+(`torch.utils.checkpoint`, non-reentrant), in pieces of `TOKENS_PER_PIECE` tokens, so that backward holds one piece's
+intermediates at a time rather than the whole sequence's. It is registered in transformers' ExpertsInterface, so it
+serves any model whose experts class uses `@use_experts_implementation` (gpt-oss, Qwen3-MoE, Mixtral, SinkMoe); with
+no gradient it is plain `grouped_mm`. Expert parallelism is left to `grouped_mm` itself.
 """
 
 import torch
@@ -14,6 +15,10 @@ from torch.utils.checkpoint import checkpoint
 from transformers.integrations.moe import ALL_EXPERTS_FUNCTIONS, grouped_mm_experts_forward
 
 NAME = "grouped_mm_recompute"
+# Tokens are routed independently, so pieces of a sequence give the same outputs. The piece bounds backward's peak:
+# at 2048 tokens and top-2 in gpt-oss-small, a GRPO step on 2 x 8K tokens peaked 0.26 GB lower than with one piece
+# (README, "Benchmark results"); smaller pieces saved nothing more there.
+TOKENS_PER_PIECE = 2048
 
 
 def grouped_mm_recompute_experts_forward(self, hidden_states: torch.Tensor, top_k_index: torch.Tensor,
@@ -21,8 +26,10 @@ def grouped_mm_recompute_experts_forward(self, hidden_states: torch.Tensor, top_
     if not torch.is_grad_enabled():
         return grouped_mm_experts_forward(self, hidden_states, top_k_index, top_k_weights)
     # No random op runs inside the experts, so the RNG state need not be replayed.
-    return checkpoint(grouped_mm_experts_forward, self, hidden_states, top_k_index, top_k_weights,
-                      use_reentrant=False, preserve_rng_state=False)
+    pieces = [checkpoint(grouped_mm_experts_forward, self, *piece, use_reentrant=False, preserve_rng_state=False)
+              for piece in zip(*(t.split(TOKENS_PER_PIECE) for t in (hidden_states, top_k_index, top_k_weights)),
+                               strict=True)]
+    return pieces[0] if len(pieces) == 1 else torch.cat(pieces)
 
 
 ALL_EXPERTS_FUNCTIONS.register(NAME, grouped_mm_recompute_experts_forward)

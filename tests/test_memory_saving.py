@@ -1,14 +1,19 @@
-"""What keeps training memory past attention down: the chunked `labels` loss (no [tokens, vocab] logits) and the
-`grouped_mm_recompute` experts (intermediates recomputed in backward). Each is checked against an independent
-reference: transformers' own causal-LM loss on full logits, and the experts classes' own eager loops."""
+"""What keeps training memory past attention down: the chunked `labels` loss (no [tokens, vocab] logits), the
+`grouped_mm_recompute` experts (intermediates recomputed in backward, piece by piece) and the CPU tiles of TRL's fused
+LM head. Each is checked against an independent reference: transformers' own causal-LM loss on full logits, the
+experts classes' own eager loops, a dense fp64 log-softmax."""
 
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 from transformers import AutoModelForCausalLM, GptOssConfig
 from transformers.loss.loss_utils import ForCausalLMLoss
+from trl.kernels import chunked_logprob
 
 from modeling_sinkmoe import SinkMoeConfig, SinkMoeForCausalLM
+from modeling_sinkmoe import experts as experts_module
 from modeling_sinkmoe.modeling_sinkmoe import chunked_causal_lm_loss
+from trainer import adapter
 
 SMALL = dict(vocab_size=97, hidden_size=32, intermediate_size=32, num_hidden_layers=2, num_attention_heads=4,
              num_key_value_heads=2, num_local_experts=4, num_experts_per_tok=2, sliding_window=4)
@@ -108,8 +113,10 @@ def gpt_oss_config():
                         layer_types=["sliding_attention", "full_attention"], head_dim=8)
 
 
+@pytest.mark.parametrize("piece", [5, 2048])  # 24 tokens: pieces of 5, 5, 5, 5, 4, or one piece
 @pytest.mark.parametrize("make_config", [sinkmoe_config, gpt_oss_config])
-def test_recomputed_experts_give_the_eager_experts_loss_and_gradients(make_config):
+def test_recomputed_experts_give_the_eager_experts_loss_and_gradients(make_config, piece, monkeypatch):
+    monkeypatch.setattr(experts_module, "TOKENS_PER_PIECE", piece)
     x = torch.randint(0, SMALL["vocab_size"], (2, 12))
     results = {}
     for impl in ("eager", "grouped_mm_recompute"):
@@ -150,3 +157,65 @@ def test_recomputed_experts_save_only_their_inputs():
         saved[impl] = sum(sizes) - sum(p.numel() for p in experts.parameters())
     assert saved["grouped_mm"] > 10 * 64 * SMALL["hidden_size"]
     assert saved["grouped_mm_recompute"] <= 64 * SMALL["hidden_size"] + 64 * 2 * 2
+
+
+def test_recomputed_experts_run_backward_one_piece_at_a_time(monkeypatch):
+    """Backward recomputes the experts in pieces of TOKENS_PER_PIECE tokens and finishes each piece's grouped GEMMs
+    before it starts the next piece's, so it never holds more than one piece's intermediates."""
+    monkeypatch.setattr(experts_module, "TOKENS_PER_PIECE", 10)
+    torch.manual_seed(0)
+    model = AutoModelForCausalLM.from_config(SinkMoeConfig(**SMALL), experts_implementation="grouped_mm_recompute")
+    experts = model.model.layers[0].mlp.experts
+    tokens = torch.randn(15, SMALL["hidden_size"], requires_grad=True)  # pieces of 10 and 5 tokens: 20 and 10 rows
+    index, weights = torch.randint(0, 4, (15, 2)), torch.rand(15, 2)
+    rows = []
+
+    class GroupedGemmRows(TorchDispatchMode):  # the (token, slot) rows each grouped GEMM of backward works on
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func is torch.ops.aten._grouped_mm.default:
+                rows.append(next(d for a in args if isinstance(a, torch.Tensor) for d in a.shape if d in (10, 20, 30)))
+            return func(*args, **(kwargs or {}))
+
+    out = experts(tokens, index, weights)
+    with GroupedGemmRows():
+        out.pow(2).sum().backward()
+    # the last piece first (autograd runs the latest nodes first): recompute (2 GEMMs) and backward (4) of each
+    assert rows == [10] * 6 + [20] * 6
+
+
+def test_lm_head_tiles_fit_the_vocabulary_on_cpu(monkeypatch):
+    monkeypatch.setattr(chunked_logprob, "TOKEN_CHUNK_SIZE", chunked_logprob.TOKEN_CHUNK_SIZE)  # restored after
+    for vocab, tokens in ((97, 4096), (2048, 1024), (49152, 64)):  # 2**21 logits a tile, within TRL's 64..4096
+        adapter.fit_lm_head_tile(_Head(vocab), torch.device("cpu"))
+        assert chunked_logprob.TOKEN_CHUNK_SIZE == tokens, vocab
+
+
+class _Head(torch.nn.Module):
+    def __init__(self, vocab):
+        super().__init__()
+        self.head = torch.nn.Linear(4, vocab, bias=False)
+
+    def get_output_embeddings(self):
+        return self.head
+
+
+@pytest.mark.parametrize("tile_tokens", [7, 4096])
+def test_trls_fused_head_with_small_tiles_equals_dense_fp64(tile_tokens, monkeypatch):
+    """The tile only cuts the same sums differently: log-probs, entropy and gradients against a dense fp64 reference."""
+    monkeypatch.setattr(chunked_logprob, "TOKEN_CHUNK_SIZE", tile_tokens)
+    g = torch.Generator().manual_seed(0)
+    hidden = torch.randn(50, 16, generator=g, requires_grad=True)
+    weight = torch.randn(300, 16, generator=g, requires_grad=True)
+    targets = torch.randint(0, 300, (50,), generator=g)
+    logps, entropy, *_ = chunked_logprob.ChunkedLogProbFunction.apply(hidden, weight, None, targets, 0.7, 128, None,
+                                                                      1.0, ("log_probs", "entropy"))
+    w_lp, w_ent = torch.randn(50, generator=g), torch.randn(50, generator=g)
+    (logps * w_lp + entropy * w_ent).sum().backward()
+    h64, W64 = hidden.detach().double().requires_grad_(), weight.detach().double().requires_grad_()
+    log_p = torch.log_softmax(h64 @ W64.T / 0.7, dim=-1)
+    want_lp, want_ent = log_p.gather(1, targets[:, None]).squeeze(1), -(log_p.exp() * log_p).sum(-1)
+    (want_lp * w_lp.double() + want_ent * w_ent.double()).sum().backward()
+    torch.testing.assert_close(logps.double(), want_lp, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(entropy.double(), want_ent, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(hidden.grad.double(), h64.grad, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(weight.grad.double(), W64.grad, rtol=1e-4, atol=1e-5)

@@ -7,8 +7,9 @@ import torch
 from datasets import Dataset
 from transformers import AutoModelForCausalLM, AutoTokenizer
 from trl import SFTConfig, SFTTrainer
+from trl.kernels import chunked_logprob
 
-from trainer import PackedSFTTrainer
+from trainer import PackedSFTTrainer, adapter
 
 
 def episodes(vocab: int, seed: int = 0) -> Dataset:
@@ -61,9 +62,12 @@ def test_packed_sft_loss_and_gradients_equal_trls(attn, num_items, tiny_checkpoi
         torch.testing.assert_close(grad, ref_grads[name], rtol=1e-4, atol=1e-6, msg=name)
 
 
-def test_packed_sft_trains_and_evaluates(tiny_checkpoint, tmp_path):
+def test_packed_sft_trains_and_evaluates(tiny_checkpoint, tmp_path, monkeypatch):
+    monkeypatch.setattr(chunked_logprob, "TOKEN_CHUNK_SIZE", chunked_logprob.TOKEN_CHUNK_SIZE)  # restored after
+    monkeypatch.setattr(adapter, "LM_HEAD_TILE_ELEMENTS", 1600)  # fewer logits than 64 tokens' worth
     trainer = trainer_for(PackedSFTTrainer, tiny_checkpoint("sinkmoe"), "sink_flex", tmp_path,
                           eval_dataset=episodes(100, seed=1))
+    assert chunked_logprob.TOKEN_CHUNK_SIZE == 64  # TRL's tiles stay at least 64 tokens
     trainer.args.logging_steps = 1
     trainer.train()
     assert trainer.state.global_step == 1 and trainer.update_packer.last_rows

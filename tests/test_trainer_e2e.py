@@ -9,9 +9,10 @@ import torch
 from datasets import Dataset
 from peft import LoraConfig
 from transformers import AutoModelForCausalLM, AutoTokenizer, TrainerCallback
+from trl.kernels import chunked_logprob
 
 import envs
-from trainer import MultiTurnGRPOConfig, MultiTurnGRPOTrainer
+from trainer import MultiTurnGRPOConfig, MultiTurnGRPOTrainer, adapter
 from trainer.trainer import EPISODES_FILE
 
 FAST = {"report_to": [], "use_cpu": True, "save_strategy": "no", "activation_checkpointing": False,
@@ -99,6 +100,16 @@ def test_console_shows_one_line_per_step(tiny_checkpoint, tmp_path, capsys):
     assert [line.split(" | ")[0] for line in steps] == ["step 1/2", "step 2/2"]
     assert all(" | reward " in line and " | rollout " in line and " | update " in line for line in steps)
     assert not any(line.lstrip().startswith("{") for line in lines)  # no metrics dict on screen
+
+
+def test_trainers_fit_trls_lm_head_tile_to_the_vocabulary(tiny_checkpoint, tmp_path, monkeypatch):
+    monkeypatch.setattr(chunked_logprob, "TOKEN_CHUNK_SIZE", chunked_logprob.TOKEN_CHUNK_SIZE)  # restored after
+    model, tok = load(tiny_checkpoint)
+    vocab = model.get_output_embeddings().weight.shape[0]
+    monkeypatch.setattr(adapter, "LM_HEAD_TILE_ELEMENTS", 100 * vocab)
+    MultiTurnGRPOTrainer(model, config(tmp_path), env_factory=toy_env, train_dataset=envs.toy_tasks(4),
+                         processing_class=tok)
+    assert chunked_logprob.TOKEN_CHUNK_SIZE == 100
 
 
 def test_paper_loss_defaults(tmp_path):

@@ -16,6 +16,8 @@ The trainer plugs into GRPOTrainer through its public (experimental) `rollout_fu
   `completion_mask` (right-padded), `tool_mask`, `advantages`, `old_per_token_logps`, `ref_per_token_logps`;
 - for packed SFT (`SFTHooks`): `SFTTrainer.compute_loss` (overridden), `.aux_loss_enabled`,
   `.router_aux_loss_coef`, `._total_train_tokens` and the fused LM head SFTTrainer patches onto its model;
+- for both, the tiles of TRL's fused LM head (`fit_lm_head_tile`): `trl.kernels.chunked_logprob.TOKEN_CHUNK_SIZE`,
+  `._use_triton` and `trl.trainer.utils._CHUNKED_LOGPROB_CHUNK_SIZE`;
 - for packed updates (`trainer/packing.py`): `GRPOTrainer._get_per_token_logps_and_entropies(model, input_ids,
   attention_mask, logits_to_keep, batch_size, compute_entropy, compute_aux_loss, **multimodal)`, overridden (the
   policy, old and reference passes all go through it), and the fused LM head TRL patches onto the policy and the
@@ -33,6 +35,8 @@ from typing import Any
 
 import torch
 import trl
+from trl.kernels import chunked_logprob
+from trl.trainer import utils as trl_utils
 
 from trainer.packing import PackedForward, Row, global_max
 
@@ -202,3 +206,25 @@ def silence_unscored_warning() -> None:
     grpo_logger = logging.getLogger("trl.trainer.grpo_trainer")
     if not any(isinstance(f, _DropUnscoredWarning) for f in grpo_logger.filters):
         grpo_logger.addFilter(_DropUnscoredWarning())
+
+
+# Elements of one [tokens, vocabulary chunk] tile of TRL's fused LM head without Triton: 8 MB in fp32.
+LM_HEAD_TILE_ELEMENTS = 2**21
+_TRL_TILE_TOKENS = chunked_logprob.TOKEN_CHUNK_SIZE
+
+
+def fit_lm_head_tile(model, device: torch.device) -> None:
+    """Shrink the token side of TRL's fused-LM-head tiles on devices without Triton (CPU), to about
+    `LM_HEAD_TILE_ELEMENTS` logits a tile.
+
+    TRL scores [TOKEN_CHUNK_SIZE (4096), min(vocab, 32768)] tiles of logits. Triton folds a tile in one kernel,
+    but TRL's torch fallback holds about seven fp32 temporaries of the tile at once in backward: 0.24 GB for
+    gpt-oss-small's 2K vocabulary (seen in a profile of its GRPO step on 2 x 8K tokens), 3.8 GB for a 49K one
+    (SmolLM2). The tile
+    size changes only how the same sums are cut, never what they are. TRL reads the constant at call time, so this
+    module-wide setting serves every fused head in the process; the last model fitted sets it.
+    """
+    if chunked_logprob._use_triton(device):
+        return
+    width = min(model.get_output_embeddings().weight.shape[0], trl_utils._CHUNKED_LOGPROB_CHUNK_SIZE)
+    chunked_logprob.TOKEN_CHUNK_SIZE = max(64, min(_TRL_TILE_TOKENS, LM_HEAD_TILE_ELEMENTS // width))

@@ -23,3 +23,4 @@ class PackedSFTTrainer(adapter.SFTHooks, SFTTrainer):
     def __init__(self, *args, max_packed_tokens: int | None = None, share_prefixes: bool = True, **kwargs):
         super().__init__(*args, **kwargs)
         self.update_packer = UpdatePacker(max_packed_tokens, share_prefixes)
+        adapter.fit_lm_head_tile(self.model, self.accelerator.device)

@@ -156,6 +156,7 @@ class MultiTurnGRPOTrainer(adapter.GRPOHooks, GRPOTrainer):
         self.rollout_worker = RolloutWorker(self.env_factory, self.renderer, generate, args.rollout_budget, args.seed,
                                             self.accelerator, first_env=first_env)
         self.update_packer = UpdatePacker(args.max_packed_tokens, args.share_prefixes) if args.pack_updates else None
+        adapter.fit_lm_head_tile(self.model, self.accelerator.device)
         adapter.silence_unscored_warning()  # the rollout worker logs one line per failed episode instead
         self.dynamic_sampler = None
         if args.dynamic_sampling:
