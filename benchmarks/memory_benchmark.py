@@ -194,7 +194,10 @@ def run_point(point: Point, seed: int, steps: int) -> Point:
     if point.lm_head == "fused":
         from trl.trainer import add_fused_lm_head
 
+        from trainer import adapter
+
         add_fused_lm_head(model)
+        adapter.fit_lm_head_tile(model, torch.device(point.device))  # the tiles the trainers use
         head = {"fused_lm_head": True}
     ids = torch.randint(0, model.config.vocab_size, (point.batch, point.length), device=point.device)
 

@@ -286,7 +286,13 @@ def test_infrastructure_faults_are_counted_not_scored(capsys):
     assert (rows["a"]["trials"], rows["a"]["faulted"], rows["a"]["pass^2"]) == (1, 1, None)
     assert (rows["c"]["trials"], rows["c"]["reward_mean"]) == (0, None)
     eval_retail.print_table(res)
-    assert "3 episodes ended by an infrastructure fault (env_timeout: 2, env_error: 1)" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "3 episodes ended by an infrastructure fault (env_timeout: 2, env_error: 1)" in out
+    assert "retail/test, 2 tasks x 2 trials" in out
+    named = eval_retail.results(eval_retail.EvalArguments(num_trials=2, task_ids=["a", "b"]), "m", "sink_flex",
+                                episodes, {})
+    eval_retail.print_table(named)  # tasks named by id come from no split, whatever --split says
+    assert named["split"] is None and "retail tasks a b, 2 tasks x 2 trials" in capsys.readouterr().out
     with pytest.raises(ru.RecipeError, match=r"no episode ran to an end: 2 ended .* \(first: env_timeout: reset"):
         eval_retail.results(eval_retail.EvalArguments(num_trials=1), "m", "sink_flex", episodes[4:5] * 2, {})
 
