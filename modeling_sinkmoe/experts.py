@@ -16,8 +16,8 @@ from transformers.integrations.moe import ALL_EXPERTS_FUNCTIONS, grouped_mm_expe
 
 NAME = "grouped_mm_recompute"
 # Tokens are routed independently, so pieces of a sequence give the same outputs. The piece bounds backward's peak:
-# at 2048 tokens and top-2 in gpt-oss-small, a GRPO step on 2 x 8K tokens peaked 0.26 GB lower than with one piece
-# (README, "Benchmark results"); smaller pieces saved nothing more there.
+# in memory_benchmark.py's GRPO step of gpt-oss-small on 2 x 8K tokens (one run each, the piece size patched, a
+# loaded machine), 2048-token pieces took the peak from 0.91 to 0.65 GB, and 1024-token pieces saved nothing more.
 TOKENS_PER_PIECE = 2048
 
 

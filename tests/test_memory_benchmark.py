@@ -106,3 +106,13 @@ def test_grpo_mode_runs_a_trainer_step_padded_and_packed(tmp_path):
     assert header in table
     assert "| 48x2 + 160x2 | 416 (640) |" in table
     assert (tmp_path / "memory_benchmark.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_lm_head_tiles_benchmark_runs_each_tile_and_marks_the_trainers(capsys):
+    import lm_head_tiles
+
+    rows = lm_head_tiles.main(["--vocab", "300", "--hidden", "8", "--tokens", "600", "--tile_tokens", "4096", "256"])
+    assert [r["tile_tokens"] for r in rows] == [4096, 256] and all(r["peak_gb"] >= 0 and r["s"] >= 0 for r in rows)
+    assert "| 4096 (the trainers' tile) |" in capsys.readouterr().out  # 300 logits a token: TRL's 4096 stays
+    with pytest.raises(SystemExit, match="must be >= 1"):
+        lm_head_tiles.main(["--tile_tokens", "0"])

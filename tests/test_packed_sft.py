@@ -64,10 +64,10 @@ def test_packed_sft_loss_and_gradients_equal_trls(attn, num_items, tiny_checkpoi
 
 def test_packed_sft_trains_and_evaluates(tiny_checkpoint, tmp_path, monkeypatch):
     monkeypatch.setattr(chunked_logprob, "TOKEN_CHUNK_SIZE", chunked_logprob.TOKEN_CHUNK_SIZE)  # restored after
-    monkeypatch.setattr(adapter, "LM_HEAD_TILE_ELEMENTS", 1600)  # fewer logits than 64 tokens' worth
+    monkeypatch.setattr(adapter, "LM_HEAD_TILE_ELEMENTS", 1600)  # fewer logits than 256 tokens' worth
     trainer = trainer_for(PackedSFTTrainer, tiny_checkpoint("sinkmoe"), "sink_flex", tmp_path,
                           eval_dataset=episodes(100, seed=1))
-    assert chunked_logprob.TOKEN_CHUNK_SIZE == 64  # TRL's tiles stay at least 64 tokens
+    assert chunked_logprob.TOKEN_CHUNK_SIZE == 256  # tiles stay at least 256 tokens
     trainer.args.logging_steps = 1
     trainer.train()
     assert trainer.state.global_step == 1 and trainer.update_packer.last_rows

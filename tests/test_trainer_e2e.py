@@ -106,10 +106,10 @@ def test_trainers_fit_trls_lm_head_tile_to_the_vocabulary(tiny_checkpoint, tmp_p
     monkeypatch.setattr(chunked_logprob, "TOKEN_CHUNK_SIZE", chunked_logprob.TOKEN_CHUNK_SIZE)  # restored after
     model, tok = load(tiny_checkpoint)
     vocab = model.get_output_embeddings().weight.shape[0]
-    monkeypatch.setattr(adapter, "LM_HEAD_TILE_ELEMENTS", 100 * vocab)
+    monkeypatch.setattr(adapter, "LM_HEAD_TILE_ELEMENTS", 300 * vocab)
     MultiTurnGRPOTrainer(model, config(tmp_path), env_factory=toy_env, train_dataset=envs.toy_tasks(4),
                          processing_class=tok)
-    assert chunked_logprob.TOKEN_CHUNK_SIZE == 100
+    assert chunked_logprob.TOKEN_CHUNK_SIZE == 300
 
 
 def test_paper_loss_defaults(tmp_path):

@@ -213,18 +213,23 @@ LM_HEAD_TILE_ELEMENTS = 2**21
 _TRL_TILE_TOKENS = chunked_logprob.TOKEN_CHUNK_SIZE
 
 
+def lm_head_tile_tokens(vocab: int) -> int:
+    """Tokens of a fused-LM-head tile on a device without Triton: about `LM_HEAD_TILE_ELEMENTS` logits, within
+    256..4096 tokens. `benchmarks/lm_head_tiles.py`, 8K tokens of a 49K vocabulary: TRL's 4096-token tiles 4.77 GB
+    in 33.6 s, 256-token tiles 0.43 GB in 32.1 s, 64-token tiles 0.25 GB but slower (34.8 s)."""
+    width = min(vocab, trl_utils._CHUNKED_LOGPROB_CHUNK_SIZE)
+    return max(256, min(_TRL_TILE_TOKENS, LM_HEAD_TILE_ELEMENTS // width))
+
+
 def fit_lm_head_tile(model, device: torch.device) -> None:
-    """Shrink the token side of TRL's fused-LM-head tiles on devices without Triton (CPU), to about
-    `LM_HEAD_TILE_ELEMENTS` logits a tile.
+    """Shrink the token side of TRL's fused-LM-head tiles on devices without Triton (CPU) to
+    `lm_head_tile_tokens(vocab)`.
 
     TRL scores [TOKEN_CHUNK_SIZE (4096), min(vocab, 32768)] tiles of logits. Triton folds a tile in one kernel,
     but TRL's torch fallback holds about seven fp32 temporaries of the tile at once in backward: 0.24 GB for
-    gpt-oss-small's 2K vocabulary (seen in a profile of its GRPO step on 2 x 8K tokens), 3.8 GB for a 49K one
-    (SmolLM2). The tile
-    size changes only how the same sums are cut, never what they are. TRL reads the constant at call time, so this
-    module-wide setting serves every fused head in the process; the last model fitted sets it.
+    gpt-oss-small's 2K vocabulary (seen in a profile of its GRPO step on 2 x 8K tokens), 4.8 GB at 8K tokens of a
+    49K one (SmolLM2's). The tile size changes only how the same sums are cut, never what they are. TRL reads the constant at
+    call time, so this module-wide setting serves every fused head in the process; the last model fitted sets it.
     """
-    if chunked_logprob._use_triton(device):
-        return
-    width = min(model.get_output_embeddings().weight.shape[0], trl_utils._CHUNKED_LOGPROB_CHUNK_SIZE)
-    chunked_logprob.TOKEN_CHUNK_SIZE = max(64, min(_TRL_TILE_TOKENS, LM_HEAD_TILE_ELEMENTS // width))
+    if not chunked_logprob._use_triton(device):
+        chunked_logprob.TOKEN_CHUNK_SIZE = lm_head_tile_tokens(model.get_output_embeddings().weight.shape[0])
