@@ -129,7 +129,8 @@ def results(a: EvalArguments, path: str, attn: str, episodes: list[dict], logged
 
     return {
         "model": path, "attn_implementation": attn, "action_format": a.action_format,
-        "domain": a.domain, "split": None if a.task_ids else a.split, "task_ids": a.task_ids, "tasks": len(per_task), "trials": k,
+        "domain": a.domain, "split": None if a.task_ids else a.split, "task_ids": a.task_ids,
+        "tasks": len(per_task), "trials": k,
         "reward_mean@1": mean("reward_mean"), "reward_se@1": standard_error([r for v in per_task.values() for r in v]),
         **{f"pass^{j}": mean(f"pass^{j}") for j in range(1, k + 1)},
         "faulted_episodes": sum(map(len, faults.values())),

@@ -103,7 +103,7 @@ def build(argv: list[str] | None = None):
     from trl import SFTTrainer, get_peft_config
 
     from modeling_sinkmoe.tiny import SIZES
-    from trainer import PackedSFTTrainer
+    from trainer import PackedSFTTrainer, adapter
 
     script, args, model_args = parse_args(argv)
     attn = ru.check_attn_implementation(model_args.attn_implementation)
@@ -127,6 +127,7 @@ def build(argv: list[str] | None = None):
     trainer = (PackedSFTTrainer if script.pack_episodes else SFTTrainer)(
         model, args=args, train_dataset=dataset, processing_class=tokenizer, peft_config=get_peft_config(model_args),
         **packing)
+    adapter.fit_lm_head_tile(trainer.model, trainer.accelerator.device)  # PackedSFTTrainer does; TRL's does not
     return trainer, {"model": model_path, "attn_implementation": attn, "tasks": tasks, "output_dir": args.output_dir}
 
 

@@ -118,18 +118,24 @@ def test_sft_run_trains_and_saves_a_loadable_model(tiny_checkpoint, tmp_path):
     assert json.loads((out / "sft_summary.json").read_text())["tasks"][0]["task_id"] == "105"
 
 
-def test_packed_sft_run_equals_the_padded_one(tiny_checkpoint, tmp_path):
+def test_packed_sft_run_equals_the_padded_one(tiny_checkpoint, tmp_path, monkeypatch):
     """`--pack_episodes true`: two retail expert episodes a step, their shared policy prompt computed once in one
-    prefix-tree row; the same loss as TRL's padded SFT of the same batch (gradients: tests/test_packed_sft.py)."""
-    from trainer import PackedSFTTrainer
+    prefix-tree row; the same loss as TRL's padded SFT of the same batch (gradients: tests/test_packed_sft.py).
+    Both fit TRL's LM-head tile, here at its 256-token floor, so each ~8K-token episode spans many tiles."""
+    from trl.kernels import chunked_logprob
 
+    from trainer import PackedSFTTrainer, adapter
+
+    monkeypatch.setattr(adapter, "LM_HEAD_TILE_ELEMENTS", 1)
     losses = {}
     for pack in ("true", "false"):
+        monkeypatch.setattr(chunked_logprob, "TOKEN_CHUNK_SIZE", 4096)
         trainer, _ = sft_warmstart.build([
             "--task_ids", "105", "88", "--max_steps", "1", "--learning_rate", "1e-2", "--per_device_train_batch_size",
             "2", "--logging_steps", "1", "--disable_tqdm", "true", "--pack_episodes", pack, "--seed", "0",
             "--model_name_or_path", str(tiny_checkpoint()), "--output_dir", str(tmp_path / pack)])
         assert isinstance(trainer, PackedSFTTrainer) == (pack == "true")
+        assert chunked_logprob.TOKEN_CHUNK_SIZE == 256
         trainer.train()
         losses[pack] = [row["loss"] for row in trainer.state.log_history if "loss" in row]
         if pack == "true":
