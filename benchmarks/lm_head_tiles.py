@@ -22,7 +22,7 @@ from memory_benchmark import _Memory
 
 def point(vocab: int, hidden: int, tokens: int, tile_tokens: int) -> dict:
     import torch
-    import trl.trainer.utils  # noqa: F401  (the head's backward imports it: load it before measuring)
+    import trl.trainer.utils  # the head's backward imports it: loaded before measuring
     from trl.kernels import chunked_logprob
 
     chunked_logprob.TOKEN_CHUNK_SIZE = tile_tokens
@@ -33,7 +33,8 @@ def point(vocab: int, hidden: int, tokens: int, tile_tokens: int) -> dict:
     memory = _Memory("cpu")
     memory.start()
     start = time.perf_counter()
-    logps, entropy, *_ = chunked_logprob.ChunkedLogProbFunction.apply(h, w, None, targets, 1.0, 32768, None, 1.0,
+    width = trl.trainer.utils._CHUNKED_LOGPROB_CHUNK_SIZE  # the vocabulary chunk TRL's fused head passes
+    logps, entropy, *_ = chunked_logprob.ChunkedLogProbFunction.apply(h, w, None, targets, 1.0, width, None, 1.0,
                                                                       ("log_probs", "entropy"))
     (logps.sum() + entropy.sum()).backward()
     return {"vocab": vocab, "hidden": hidden, "tokens": tokens, "tile_tokens": tile_tokens,
@@ -56,7 +57,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     from trainer.adapter import lm_head_tile_tokens
 
     fitted, rows = lm_head_tile_tokens(args.vocab), []
-    print(f"| tile tokens | peak GB | s |  (vocab {args.vocab}, hidden {args.hidden}, {args.tokens} tokens)\n|---|---|---|")
+    print(f"vocab {args.vocab}, hidden {args.hidden}, {args.tokens} tokens\n")
+    print("| tile tokens | peak GB | s |\n|---|---|---|")
     for tile in args.tile_tokens:
         cmd = [sys.executable, __file__, "--worker", "--vocab", str(args.vocab), "--hidden", str(args.hidden),
                "--tokens", str(args.tokens), "--tile_tokens", str(tile)]

@@ -7,7 +7,10 @@ attention. This implementation saves only the layer's inputs and runs the expert
 (`torch.utils.checkpoint`, non-reentrant), in pieces of `TOKENS_PER_PIECE` tokens, so that backward holds one piece's
 intermediates at a time rather than the whole sequence's. It is registered in transformers' ExpertsInterface, so it
 serves any model whose experts class uses `@use_experts_implementation` (gpt-oss, Qwen3-MoE, Mixtral, SinkMoe); with
-no gradient it is plain `grouped_mm`. Expert parallelism is left to `grouped_mm` itself.
+no gradient it is plain `grouped_mm`. Expert parallelism is left to `grouped_mm` itself. Under activation checkpointing
+of the decoder layers (the GRPO trainer's default) the experts then run three times a step: forward, the layer's
+recompute and their own. The piece size was measured on CPU only; on a GPU, fewer rows per expert may cost
+`grouped_mm` throughput.
 """
 
 import torch

@@ -129,8 +129,8 @@ def results(a: EvalArguments, path: str, attn: str, episodes: list[dict], logged
 
     return {
         "model": path, "attn_implementation": attn, "action_format": a.action_format,
-        "domain": a.domain, "split": None if a.task_ids else a.split, "task_ids": a.task_ids,
-        "tasks": len(per_task), "trials": k,
+        "domain": a.domain, "split": None if a.task_ids else a.split,
+        "task_ids": list(per_task) if a.task_ids else None, "tasks": len(per_task), "trials": k,
         "reward_mean@1": mean("reward_mean"), "reward_se@1": standard_error([r for v in per_task.values() for r in v]),
         **{f"pass^{j}": mean(f"pass^{j}") for j in range(1, k + 1)},
         "faulted_episodes": sum(map(len, faults.values())),
@@ -184,7 +184,9 @@ def print_table(res: dict) -> None:
     for row in res["per_task"]:
         print("| " + " | ".join(cell(row[h]) for h in head) + " |")
     scores = ", ".join(f"pass^{j} = {cell(res[f'pass^{j}'])}" for j in range(1, k + 1))
-    where = f"{res['domain']}/{res['split']}" if res["split"] else f"{res['domain']} tasks {' '.join(res['task_ids'])}"
+    ids = res["task_ids"] or []
+    named = " ".join(ids[:8]) + (f" ... ({len(ids)} tasks)" if len(ids) > 8 else "")
+    where = f"{res['domain']}/{res['split']}" if res["split"] else f"{res['domain']} tasks {named}"
     print(f"\n{where}, {res['tasks']} tasks x {k} trials: {scores}")
     usage = res["user_usage"]
     if usage["calls"]:

@@ -1,6 +1,6 @@
 """Shared pytest setup: offline litellm (imported by tau2), the project's cache folder in a temporary folder of the
-session (so runs share no state and the user's cache is never written), CUDA skips, and checkpoints built once per
-session."""
+session (so runs share no state and the user's cache is never written), CUDA skips, checkpoints built once per
+session, and TRL's LM-head tile restored after each test."""
 
 import atexit
 import os
@@ -17,6 +17,17 @@ atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 
 import pytest  # noqa: E402
 import torch  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _trl_lm_head_tile():
+    """The trainers set TRL's module-wide LM-head tile (`trainer.adapter.fit_lm_head_tile`): each test starts from
+    TRL's own value and leaves it so, whatever it built."""
+    from trl.kernels import chunked_logprob
+
+    saved = chunked_logprob.TOKEN_CHUNK_SIZE
+    yield
+    chunked_logprob.TOKEN_CHUNK_SIZE = saved
 
 
 def pytest_collection_modifyitems(config, items):

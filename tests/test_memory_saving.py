@@ -184,10 +184,13 @@ def test_recomputed_experts_run_backward_one_piece_at_a_time(monkeypatch):
 
 
 def test_lm_head_tiles_fit_the_vocabulary_on_cpu(monkeypatch):
-    monkeypatch.setattr(chunked_logprob, "TOKEN_CHUNK_SIZE", chunked_logprob.TOKEN_CHUNK_SIZE)  # restored after
     for vocab, tokens in ((97, 4096), (2048, 1024), (49152, 256)):  # 2**21 logits a tile, within 256..4096
         adapter.fit_lm_head_tile(_Head(vocab), torch.device("cpu"))
         assert chunked_logprob.TOKEN_CHUNK_SIZE == tokens, vocab
+    monkeypatch.setattr(chunked_logprob, "_use_triton", lambda device: True)  # Triton folds a tile in one kernel
+    chunked_logprob.TOKEN_CHUNK_SIZE = 4096
+    adapter.fit_lm_head_tile(_Head(49152), torch.device("cpu"))
+    assert chunked_logprob.TOKEN_CHUNK_SIZE == 4096
 
 
 class _Head(torch.nn.Module):

@@ -63,7 +63,6 @@ def test_packed_sft_loss_and_gradients_equal_trls(attn, num_items, tiny_checkpoi
 
 
 def test_packed_sft_trains_and_evaluates(tiny_checkpoint, tmp_path, monkeypatch):
-    monkeypatch.setattr(chunked_logprob, "TOKEN_CHUNK_SIZE", chunked_logprob.TOKEN_CHUNK_SIZE)  # restored after
     monkeypatch.setattr(adapter, "LM_HEAD_TILE_ELEMENTS", 1600)  # fewer logits than 256 tokens' worth
     trainer = trainer_for(PackedSFTTrainer, tiny_checkpoint("sinkmoe"), "sink_flex", tmp_path,
                           eval_dataset=episodes(100, seed=1))

@@ -103,7 +103,6 @@ def test_console_shows_one_line_per_step(tiny_checkpoint, tmp_path, capsys):
 
 
 def test_trainers_fit_trls_lm_head_tile_to_the_vocabulary(tiny_checkpoint, tmp_path, monkeypatch):
-    monkeypatch.setattr(chunked_logprob, "TOKEN_CHUNK_SIZE", chunked_logprob.TOKEN_CHUNK_SIZE)  # restored after
     model, tok = load(tiny_checkpoint)
     vocab = model.get_output_embeddings().weight.shape[0]
     monkeypatch.setattr(adapter, "LM_HEAD_TILE_ELEMENTS", 300 * vocab)

@@ -228,9 +228,9 @@ def fit_lm_head_tile(model, device: torch.device) -> None:
     TRL scores [TOKEN_CHUNK_SIZE (4096), min(vocab, 32768)] tiles of logits. Triton folds a tile in one kernel,
     but TRL's torch fallback holds about seven fp32 temporaries of the tile at once in backward: 0.24 GB for
     gpt-oss-small's 2K vocabulary (seen in a profile of its GRPO step on 2 x 8K tokens), 4.8 GB at 8K tokens of a
-    49K one (SmolLM2's). The tile size changes only how the same sums are cut, never what they are. TRL reads the
-    constant at call time, so this module-wide setting serves every fused head in the process; the last model
-    fitted sets it. The trainers and `recipes/sft_warmstart.py` (for TRL's own SFTTrainer) call it.
+    49K one (SmolLM2's). The tile size changes only how the same sums are cut: the results agree up to rounding.
+    TRL reads the constant at call time, so this module-wide setting serves every fused head in the process; the
+    last model fitted sets it. The trainers and `recipes/sft_warmstart.py` (for TRL's own SFTTrainer) call it.
     """
     if not chunked_logprob._use_triton(device):
         chunked_logprob.TOKEN_CHUNK_SIZE = lm_head_tile_tokens(model.get_output_embeddings().weight.shape[0])
