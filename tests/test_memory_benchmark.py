@@ -108,11 +108,13 @@ def test_grpo_mode_runs_a_trainer_step_padded_and_packed(tmp_path):
     assert (tmp_path / "memory_benchmark.png").read_bytes()[:4] == b"\x89PNG"
 
 
-def test_lm_head_tiles_benchmark_runs_each_tile_and_marks_the_trainers(capsys):
+def test_lm_head_tiles_benchmark_runs_a_tile_and_marks_the_trainers(capsys):
     import lm_head_tiles
 
-    rows = lm_head_tiles.main(["--vocab", "300", "--hidden", "8", "--tokens", "600", "--tile_tokens", "4096", "256"])
-    assert [r["tile_tokens"] for r in rows] == [4096, 256] and all(r["peak_gb"] >= 0 and r["s"] >= 0 for r in rows)
+    rows = lm_head_tiles.main(["--vocab", "300", "--hidden", "8", "--tokens", "600", "--tile_tokens", "4096"])
+    assert [r["tile_tokens"] for r in rows] == [4096] and rows[0]["peak_gb"] >= 0 and rows[0]["s"] >= 0
     assert "| 4096 (the trainers' tile) |" in capsys.readouterr().out  # 300 logits a token: TRL's 4096 stays
+    small = lm_head_tiles.point(300, 8, 600, 256)  # in this process: the worker's measurement itself
+    assert small["tile_tokens"] == 256 and small["peak_gb"] >= 0
     with pytest.raises(SystemExit, match="must be >= 1"):
         lm_head_tiles.main(["--tile_tokens", "0"])
