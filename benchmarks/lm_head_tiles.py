@@ -30,10 +30,10 @@ def point(vocab: int, hidden: int, tokens: int, tile_tokens: int) -> dict:
     h = torch.randn(tokens, hidden, generator=g).requires_grad_()
     w = (torch.randn(vocab, hidden, generator=g) * 0.02).requires_grad_()
     targets = torch.randint(0, vocab, (tokens,), generator=g)
+    width = trl.trainer.utils._CHUNKED_LOGPROB_CHUNK_SIZE  # the vocabulary chunk TRL's fused head passes
     memory = _Memory("cpu")
     memory.start()
     start = time.perf_counter()
-    width = trl.trainer.utils._CHUNKED_LOGPROB_CHUNK_SIZE  # the vocabulary chunk TRL's fused head passes
     logps, entropy, *_ = chunked_logprob.ChunkedLogProbFunction.apply(h, w, None, targets, 1.0, width, None, 1.0,
                                                                       ("log_probs", "entropy"))
     (logps.sum() + entropy.sum()).backward()

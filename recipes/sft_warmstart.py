@@ -127,7 +127,8 @@ def build(argv: list[str] | None = None):
     trainer = (PackedSFTTrainer if script.pack_episodes else SFTTrainer)(
         model, args=args, train_dataset=dataset, processing_class=tokenizer, peft_config=get_peft_config(model_args),
         **packing)
-    adapter.fit_lm_head_tile(trainer.model, trainer.accelerator.device)  # PackedSFTTrainer does; TRL's does not
+    if not script.pack_episodes:  # PackedSFTTrainer fits it itself; TRL's SFTTrainer does not
+        adapter.fit_lm_head_tile(trainer.model, trainer.accelerator.device)
     return trainer, {"model": model_path, "attn_implementation": attn, "tasks": tasks, "output_dir": args.output_dir}
 
 
