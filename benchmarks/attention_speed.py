@@ -3,6 +3,7 @@
     python benchmarks/attention_speed.py --lengths 1024 2048 4096 8192 --heads 8 --kv-heads 2 --head-dim 32
     python benchmarks/attention_speed.py --decode --lengths 1024 8192 --heads 9 --kv-heads 3 --head-dim 64
     python benchmarks/attention_speed.py --decode --batch 16 --groups 2 --shared-mask --lengths 8192
+    python benchmarks/attention_speed.py --decode --batch 8 --padded --shared-mask --lengths 1024 8192
     python benchmarks/attention_speed.py --tree --lengths 2048 8192
 
 One forward + backward of the attention function alone (q/k/v require grad, the loss is sum(out^2)) per point, best
@@ -96,12 +97,14 @@ def _row(length: int, times: dict[str, float], unit: float = 1.0, **extra) -> di
 
 
 def decode_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: int, batch: int, steps: int = 50,
-                 seed: int = 0, shared_mask: bool = False, groups: int = 0) -> dict:
+                 seed: int = 0, shared_mask: bool = False, groups: int = 0, padded: bool = False) -> dict:
     """One decode step (one query over `length` cached keys, no grad), `steps` times per timing: sink_flex with and
     without sinks against SDPA without (a single query sees every key: `is_causal=False`). The mask is built on every
     call, as a model's first layer builds it; `shared_mask` builds it once, as the model's later layers share it.
     `groups`: the rows form that many groups whose first 3/4 of keys are copies of one row's (a batch of rollouts
-    after a shared prompt), and sink_flex runs inside `sink_flex.shared_prefix` (SDPA reads every copy)."""
+    after a shared prompt), and sink_flex runs inside `sink_flex.shared_prefix` (SDPA reads every copy). `padded`: row
+    r is left-padded by r * length // (2 * batch) keys (stacked caches of unequal prompts), given to sink_flex as
+    transformers' mask function gives it and to SDPA as a boolean mask."""
     import contextlib
 
     from modeling_sinkmoe import sink_flex
@@ -127,19 +130,32 @@ def decode_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats:
         return run
 
     module = torch.nn.Module()
-    mask = sink_flex.to_mask(None, module, q, k, None) if shared_mask else None
+    keep, sdpa_mask = None, None
+    if padded:
+        keep = torch.ones(batch, length, dtype=torch.long)
+        for r in range(batch):
+            keep[r, : r * length // (2 * batch)] = 0
+        sdpa_mask = keep.bool()[:, None, None, :]
+
+    def build_mask():
+        if keep is None:
+            return sink_flex.to_mask(None, module, q, k, None)
+        return sink_flex.sink_flex_mask(batch, 1, length, q_offset=length - 1, attention_mask=keep)
+
+    mask = build_mask() if shared_mask else None
 
     def ours(s_aux):
         with layout:
-            sink_flex.sink_flex_attention_forward(module, q, k, v, mask, scaling=scale, s_aux=s_aux)
+            sink_flex.sink_flex_attention_forward(module, q, k, v, mask if shared_mask else build_mask(),
+                                                  scaling=scale, s_aux=s_aux)
 
     def sdpa():
-        F.scaled_dot_product_attention(q, k, v, is_causal=False, scale=scale, enable_gqa=gqa)
+        F.scaled_dot_product_attention(q, k, v, attn_mask=sdpa_mask, scale=scale, enable_gqa=gqa)
 
     times = {"sdpa": _time(repeat(sdpa), repeats) / steps,
              "sink_flex_no_sinks": _time(repeat(lambda: ours(None)), repeats) / steps,
              "sink_flex_sinks": _time(repeat(lambda: ours(sinks)), repeats) / steps}
-    return _row(length, times, unit=1e3, batch=batch, shared_mask=shared_mask, groups=groups)
+    return _row(length, times, unit=1e3, batch=batch, shared_mask=shared_mask, groups=groups, padded=padded)
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -158,18 +174,24 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--groups", type=int, default=0,
                         help="with --decode: rows in this many groups sharing their first 3/4 of keys, decoded "
                              "inside sink_flex.shared_prefix (0: none)")
+    parser.add_argument("--padded", action="store_true",
+                        help="with --decode: rows left-padded by different amounts (0 to half the keys)")
     args = parser.parse_args(argv)
     if args.heads % args.kv_heads or min(args.lengths) < 1 or args.repeats < 1 or args.batch < 1:
         parser.error("heads must be a multiple of kv-heads; lengths, repeats and batch must be >= 1")
     if args.groups and (not args.decode or args.groups < 0 or args.batch % args.groups):
         parser.error("--groups needs --decode and must divide --batch")
+    if args.padded and (not args.decode or args.groups):
+        parser.error("--padded needs --decode and no --groups")
     shape = f"heads {args.heads} / kv {args.kv_heads}, head_dim {args.head_dim}"
     if args.decode:
         rows = [decode_point(n, args.heads, args.kv_heads, args.head_dim, args.repeats, args.batch,
-                             shared_mask=args.shared_mask, groups=args.groups) for n in args.lengths]
+                             shared_mask=args.shared_mask, groups=args.groups, padded=args.padded)
+                for n in args.lengths]
         print(f"{shape}, batch {args.batch}, fp32, {torch.get_num_threads()} threads; one decode step, ms "
               f"(best of {args.repeats}; mask {'built once' if args.shared_mask else 'built every call'}"
-              f"{f'; {args.groups} groups sharing 3/4 of their keys' if args.groups else ''})")
+              f"{f'; {args.groups} groups sharing 3/4 of their keys' if args.groups else ''}"
+              f"{'; rows left-padded by 0 to 1/2 of the keys' if args.padded else ''})")
     elif args.tree:
         rows = [tree_point(n, args.heads, args.kv_heads, args.head_dim, args.repeats) for n in args.lengths]
         print(f"{shape}, fp32, {torch.get_num_threads()} threads; fwd+bwd seconds (best of {args.repeats}); two "

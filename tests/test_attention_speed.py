@@ -92,6 +92,35 @@ def test_grouped_decode_runs_the_shared_prefix_kernel_over_copied_keys(monkeypat
         attention_speed.main(["--decode", "--batch", "3", "--groups", "2"])
 
 
+def test_padded_decode_gives_each_row_its_padding(monkeypatch):
+    """`--decode --padded`: row r of 4 is left-padded by r * 40 // 8 keys, for sink_flex as a padding mask and for
+    SDPA as a boolean mask over the same keys."""
+    import torch
+
+    from modeling_sinkmoe import sink_flex
+
+    paddings, sdpa_masks = [], []
+    real, real_sdpa = sink_flex.sink_flex_attention_forward, torch.nn.functional.scaled_dot_product_attention
+
+    def spy(module, q, k, v, mask, s_aux=None, **kwargs):
+        paddings.append(mask.padding)
+        return real(module, q, k, v, mask, s_aux=s_aux, **kwargs)
+
+    def spy_sdpa(*args, attn_mask=None, **kwargs):
+        sdpa_masks.append(attn_mask)
+        return real_sdpa(*args, attn_mask=attn_mask, **kwargs)
+
+    monkeypatch.setattr(sink_flex, "sink_flex_attention_forward", spy)
+    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", spy_sdpa)
+    (row,) = attention_speed.main(["--decode", "--padded", "--lengths", "40", "--heads", "4", "--kv-heads", "2",
+                                   "--head-dim", "8", "--repeats", "1", "--batch", "4"])
+    assert row["padded"] and len(paddings) == 2 * 50
+    assert [int((~p).sum()) for p in paddings[0]] == [0, 5, 10, 15]
+    assert all(torch.equal(m[:, 0, 0], paddings[0]) for m in sdpa_masks)
+    with pytest.raises(SystemExit):
+        attention_speed.main(["--padded", "--lengths", "40"])
+
+
 def test_tree_mode_times_a_packed_row_on_both_kernels(capsys, monkeypatch):
     """`--tree`: sink_flex sees one prefix-tree row (shared quarter once, two branches) with the kernel it picks and
     with the blockwise kernel forced; SDPA sees each episode alone."""
