@@ -10,8 +10,10 @@ One forward + backward of the attention function alone (q/k/v require grad, the 
 of `--repeats`, fp32; with `--decode`, one decode step instead (one query over the cached keys, no grad, the mean of
 50 steps); with `--tree`, fwd+bwd of one packed GRPO row instead: two episodes of each length sharing their first
 quarter, laid out as a prefix tree (the shared tokens once), with the kernel sink_flex picks (the CPU flash kernel
-per tree part) and with the blockwise kernel forced; SDPA runs each episode alone. SDPA has no sink term, so its time is the floor a sink kernel is measured against: the table's
-ratio is sink_flex-with-sinks time over SDPA time. Sliding layers (`--window`) have no fused SDPA path (a dense mask
+per tree part) and with the blockwise kernel forced; SDPA runs each episode alone. SDPA has no sink term, so its
+time is the floor a sink kernel is measured against: the table's ratio is sink_flex-with-sinks time over SDPA time.
+Decode also times transformers' `sdpa` attention function (its checks and output layout around the same kernel),
+the attention function a model without sinks runs instead of sink_flex. Sliding layers (`--window`) have no fused SDPA path (a dense mask
 would be S x S), so only full causal attention is timed here. Not a test: run it on an otherwise idle machine.
 """
 
@@ -152,10 +154,19 @@ def decode_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats:
     def sdpa():
         F.scaled_dot_product_attention(q, k, v, attn_mask=sdpa_mask, scale=scale, enable_gqa=gqa)
 
+    from transformers.integrations.sdpa_attention import sdpa_attention_forward
+
+    layer = SimpleNamespace(num_key_value_groups=heads // kv_heads, is_causal=True, training=False)
+
+    def transformers_sdpa():  # the attention function attn_implementation="sdpa" runs, output layout included
+        sdpa_attention_forward(layer, q, k, v, sdpa_mask, scaling=scale)
+
     times = {"sdpa": _time(repeat(sdpa), repeats) / steps,
+             "transformers_sdpa": _time(repeat(transformers_sdpa), repeats) / steps,
              "sink_flex_no_sinks": _time(repeat(lambda: ours(None)), repeats) / steps,
              "sink_flex_sinks": _time(repeat(lambda: ours(sinks)), repeats) / steps}
-    return _row(length, times, unit=1e3, batch=batch, shared_mask=shared_mask, groups=groups, padded=padded)
+    return _row(length, times, unit=1e3, batch=batch, shared_mask=shared_mask, groups=groups, padded=padded,
+                sinks_over_transformers_sdpa=round(times["sink_flex_sinks"] / times["transformers_sdpa"], 2))
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -208,8 +219,16 @@ def main(argv: list[str] | None = None) -> list[dict]:
     else:
         rows = [point(n, args.heads, args.kv_heads, args.head_dim, args.repeats) for n in args.lengths]
         print(f"{shape}, fp32, {torch.get_num_threads()} threads; fwd+bwd seconds (best of {args.repeats})")
-    print(f"| {'cached tokens' if args.decode else 'tokens'} | sdpa (no sinks) | sink_flex, no sinks | sink_flex, sinks "
-          "| sinks / sdpa |")
+    if args.decode:  # beside the kernel, transformers' sdpa attention function: what a user switches from
+        print("| cached tokens | sdpa (no sinks) | transformers' sdpa function | sink_flex, no sinks | sink_flex, sinks "
+              "| sinks / sdpa | sinks / transformers' sdpa |")
+        print("|---|---:|---:|---:|---:|---:|---:|")
+        for r in rows:
+            print(f"| {r['length']} | {r['sdpa']:.3f} | {r['transformers_sdpa']:.3f} | {r['sink_flex_no_sinks']:.3f} | "
+                  f"{r['sink_flex_sinks']:.3f} | {r['sinks_over_sdpa']:.2f}x | {r['sinks_over_transformers_sdpa']:.2f}x |")
+        print(json.dumps(rows))
+        return rows
+    print("| tokens | sdpa (no sinks) | sink_flex, no sinks | sink_flex, sinks | sinks / sdpa |")
     print("|---|---:|---:|---:|---:|")
     for r in rows:
         print(f"| {r['length']} | {r['sdpa']:.3f} | {r['sink_flex_no_sinks']:.3f} | {r['sink_flex_sinks']:.3f} | "

@@ -48,12 +48,19 @@ def test_decode_steps_time_one_query_over_the_cached_keys(capsys, monkeypatch):
         calls.append((tuple(q.shape), tuple(k.shape), s_aux is not None, torch.is_grad_enabled()))
         return real(module, q, k, v, mask, s_aux=s_aux, **kwargs)
 
+    from transformers.integrations import sdpa_attention
+
+    theirs, real_theirs = [], sdpa_attention.sdpa_attention_forward
     monkeypatch.setattr(sink_flex, "sink_flex_attention_forward", spy)
+    monkeypatch.setattr(sdpa_attention, "sdpa_attention_forward",
+                        lambda *a, **kw: theirs.append(tuple(a[1].shape)) or real_theirs(*a, **kw))
     (row,) = attention_speed.main(["--decode", "--lengths", "40", "--heads", "4", "--kv-heads", "2", "--head-dim", "8",
                                    "--repeats", "1", "--batch", "3"])
+    assert theirs == [(3, 4, 1, 8)] * 50
     assert set(calls) == {((3, 4, 1, 8), (3, 2, 40, 8), False, False), ((3, 4, 1, 8), (3, 2, 40, 8), True, False)}
     assert len(calls) == 2 * 50 and row["batch"] == 3 and row["sdpa"] > 0
-    assert f"| 40 | {row['sdpa']:.3f} |" in capsys.readouterr().out
+    assert row["sinks_over_transformers_sdpa"] == round(row["sink_flex_sinks"] / row["transformers_sdpa"], 2)
+    assert f"| 40 | {row['sdpa']:.3f} | {row['transformers_sdpa']:.3f} |" in capsys.readouterr().out
 
 
 def test_a_shared_decode_mask_is_built_once_and_reused(monkeypatch):
