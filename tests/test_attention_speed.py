@@ -59,7 +59,8 @@ def test_decode_steps_time_one_query_over_the_cached_keys(capsys, monkeypatch):
     assert theirs == [(3, 4, 1, 8)] * 50
     assert set(calls) == {((3, 4, 1, 8), (3, 2, 40, 8), False, False), ((3, 4, 1, 8), (3, 2, 40, 8), True, False)}
     assert len(calls) == 2 * 50 and row["batch"] == 3 and row["sdpa"] > 0
-    assert row["sinks_over_transformers_sdpa"] == round(row["sink_flex_sinks"] / row["transformers_sdpa"], 2)
+    ratio = row["sink_flex_sinks"] / row["transformers_sdpa"]  # of the rounded times
+    assert row["sinks_over_transformers_sdpa"] == pytest.approx(ratio, abs=0.01 + ratio * 1e-3)
     assert f"| 40 | {row['sdpa']:.3f} | {row['transformers_sdpa']:.3f} |" in capsys.readouterr().out
 
 
