@@ -46,6 +46,8 @@ class EvalArguments:
     max_new_tokens_per_turn: int = field(default=512, metadata={"help": "Tokens sampled per agent turn."})
     max_episode_tokens: int = field(default=32768, metadata={"help": "Cap on one episode's tokens."})
     temperature: float = field(default=1.0, metadata={"help": "Sampling temperature of the agent."})
+    greedy: bool = field(default=False, metadata={
+        "help": "Greedy decoding (the argmax token every step; temperature unused) instead of sampling."})
     tasks_per_batch: int = field(default=4, metadata={"help": "Tasks whose trials are generated together."})
     output_dir: str = field(default="outputs/eval-retail", metadata={"help": "Where results go."})
     seed: int = field(default=0, metadata={"help": "Sampling seed."})
@@ -64,6 +66,7 @@ def trainer_config(a: EvalArguments, workdir: str):
         num_generations=max(2, group), num_generations_eval=group, per_device_train_batch_size=max(2, group),
         per_device_eval_batch_size=group * a.tasks_per_batch, disable_tqdm=False, action_format=a.action_format,
         bf16=False,  # no autocast: an evaluation runs in the dtype the weights were loaded in (--dtype)
+        generation_kwargs={"do_sample": False} if a.greedy else None,
     )
 
 
@@ -131,6 +134,7 @@ def results(a: EvalArguments, path: str, attn: str, episodes: list[dict], logged
         "model": path, "attn_implementation": attn, "action_format": a.action_format,
         "domain": a.domain, "split": None if a.task_ids else a.split,
         "task_ids": list(per_task) if a.task_ids else None, "tasks": len(per_task), "trials": k,
+        "decoding": "greedy" if a.greedy else f"sampled at temperature {a.temperature}",
         "reward_mean@1": mean("reward_mean"), "reward_se@1": standard_error([r for v in per_task.values() for r in v]),
         **{f"pass^{j}": mean(f"pass^{j}") for j in range(1, k + 1)},
         "faulted_episodes": sum(map(len, faults.values())),
@@ -187,7 +191,7 @@ def print_table(res: dict) -> None:
     ids = res["task_ids"] or []
     named = " ".join(ids[:8]) + (f" ... ({len(ids)} tasks)" if len(ids) > 8 else "")
     where = f"{res['domain']}/{res['split']}" if res["split"] else f"{res['domain']} tasks {named}"
-    print(f"\n{where}, {res['tasks']} tasks x {k} trials: {scores}")
+    print(f"\n{where}, {res['tasks']} tasks x {k} trials, {res['decoding']}: {scores}")
     usage = res["user_usage"]
     if usage["calls"]:
         print(f"user simulator: {usage['calls']} calls, {usage['prompt_tokens']} prompt and "

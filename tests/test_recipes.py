@@ -13,6 +13,7 @@ from pathlib import Path
 
 import gymnasium
 import pytest
+import torch
 from transformers import AutoModelForCausalLM, TrainerCallback
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -307,6 +308,34 @@ def test_eval_recipe_end_to_end(tiny_checkpoint, tmp_path):
     assert res["reward_mean@1"] == pytest.approx(res["trainer_logged_val_reward_mean@1"])
     assert json.loads((out / "results.json").read_text())["pass^2"] == res["pass^2"]
     assert (out / "tasks.csv").read_text().splitlines()[0].startswith("task_id,trials,faulted,successes")
+
+
+def test_greedy_evaluation_does_not_sample(tiny_checkpoint, tmp_path, capsys, monkeypatch):
+    """`--greedy`: two seeds generate the same tokens; sampled at temperature 1 they differ."""
+    from transformers import GenerationMixin
+
+    generated, real = [], GenerationMixin.generate
+
+    def spy(self, *args, **kwargs):
+        out = real(self, *args, **kwargs)
+        generated[-1].append((out if isinstance(out, torch.Tensor) else out.sequences).tolist())
+        return out
+
+    monkeypatch.setattr(GenerationMixin, "generate", spy)
+
+    def run(seed, *extra):
+        generated.append([])
+        return eval_retail.main(["--model_name_or_path", str(tiny_checkpoint()), "--domain", "mock", "--split", "base",
+                                 "--env_id", "SinkFlex/Tau2Mock-v0", "--num_tasks", "2", "--max_turns", "2",
+                                 "--max_new_tokens_per_turn", "12", "--use_cpu", "true", "--seed", str(seed), *extra,
+                                 "--output_dir", str(tmp_path / f"{seed}{''.join(extra)}")])
+
+    greedy = [run(seed, "--greedy", "true") for seed in (0, 1)]
+    assert generated[0] and generated[0] == generated[1] and greedy[0]["decoding"] == "greedy"
+    assert "2 tasks x 1 trials, greedy:" in capsys.readouterr().out
+    sampled = [run(seed) for seed in (0, 1)]
+    assert generated[2] and generated[2] != generated[3]
+    assert sampled[0]["decoding"] == "sampled at temperature 1.0"
 
 
 def test_domain_switches_a_sinkflex_env_id_to_that_domains():
