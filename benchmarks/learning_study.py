@@ -49,6 +49,8 @@ class StudyArguments:
         "help": "Held-out splits for pass^k: tau2's test, synth-test (under the config's task_seed), ..."})
     heldout_tasks: int = field(default=10, metadata={"help": "Tasks of each held-out split (0: skip held-out)."})
     heldout_trials: int = field(default=1, metadata={"help": "Trials per held-out task (pass^1..pass^k)."})
+    heldout_greedy: bool = field(default=False, metadata={
+        "help": "Also evaluate every held-out model greedily (one trial per task) beside the sampled trials."})
     control_runs: bool = field(default=True, metadata={
         "help": "Train the learning_rate 0 controls. False: the start checkpoint stands in for each control's final "
                 "model (a run at learning rate 0 leaves the weights unchanged); only the controls' curves are lost."})
@@ -69,15 +71,17 @@ class StudyArguments:
 
 
 def eval_command(study: StudyArguments, cfg, model: str, out: Path, seed: int, tasks: list[str] | None,
-                 trials: int, split: str = "test") -> list[str]:
-    """Evaluate `model` on the named `tasks`, or (held-out) on the first `heldout_tasks` tasks of `split`."""
+                 trials: int, split: str = "test", greedy: bool = False) -> list[str]:
+    """Evaluate `model` on the named `tasks`, or (held-out) on the first `heldout_tasks` tasks of `split`; sampled
+    at temperature 1, or greedily."""
     script, args = cfg
     selection = ["--task_ids", *tasks] if tasks else ["--split", split, "--num_tasks", str(study.heldout_tasks),
                                                       "--task_seed", str(script.task_seed)]
     return [sys.executable, str(RECIPES / "eval_retail.py"), "--model_name_or_path", model, "--domain", script.domain,
             *selection, "--num_trials", str(trials), "--env_id", args.env_id, "--env_kwargs", json.dumps(args.env_kwargs),
             "--max_turns", str(args.max_turns), "--max_new_tokens_per_turn", str(args.max_new_tokens_per_turn),
-            "--max_episode_tokens", str(args.max_episode_tokens), "--temperature", "1.0", "--seed", str(seed),
+            "--max_episode_tokens", str(args.max_episode_tokens), "--temperature", "1.0", "--greedy", str(greedy),
+            "--seed", str(seed),
             "--tasks_per_batch", str(len(tasks) if tasks else max(1, 16 // trials)), "--use_cpu", "true", "--output_dir", str(out)]
 
 
@@ -182,9 +186,12 @@ def main(argv: list[str] | None = None) -> dict:
           f"evaluation, start {model}", flush=True)
 
     def heldout(name: str, checkpoint: str) -> list:
-        return [(f"held-out {split} {name}", eval_command(study, cfg, checkpoint, out / f"heldout-{split}-{name}", 0,
-                                                          None, study.heldout_trials, split),
-                 out / f"heldout-{split}-{name}.log") for split in study.heldout_splits if study.heldout_tasks]
+        ways = [("", study.heldout_trials, False)] + ([("greedy-", 1, True)] if study.heldout_greedy else [])
+        return [(f"held-out {split} {way}{name}", eval_command(study, cfg, checkpoint,
+                                                               out / f"heldout-{split}-{way}{name}", 0, None, trials,
+                                                               split, greedy),
+                 out / f"heldout-{split}-{way}{name}.log")
+                for split in study.heldout_splits if study.heldout_tasks for way, trials, greedy in ways]
 
     jobs = heldout("before", model)
     for s in study.seeds:
@@ -261,8 +268,9 @@ def collect(study: StudyArguments, out: Path, model: str, tasks: list[str], tria
                       "train_curve_grpo": _curve(out / f"grpo-{s}"), "train_curve_control": _curve(out / f"control-{s}")})
         for split in splits:
             control_eval = f"control-{s}" if study.control_runs else "before"
-            seeds[-1][f"heldout_{split}_grpo"] = _pass(out / f"heldout-{split}-grpo-{s}")
-            seeds[-1][f"heldout_{split}_control"] = _pass(out / f"heldout-{split}-{control_eval}")
+            for way in ("", "greedy-") if study.heldout_greedy else ("",):
+                seeds[-1][f"heldout_{split}_{way}grpo"] = _pass(out / f"heldout-{split}-{way}grpo-{s}")
+                seeds[-1][f"heldout_{split}_{way}control"] = _pass(out / f"heldout-{split}-{way}{control_eval}")
 
     def mean(key):
         return sum(r[key] for r in seeds) / len(seeds)
@@ -273,12 +281,19 @@ def collect(study: StudyArguments, out: Path, model: str, tasks: list[str], tria
               "mean_before": mean("before"), "mean_after_grpo": mean("after_grpo"),
               "mean_after_control": mean("after_control")}
     result["checks"] = checks(study, result)
+    def heldout(split: str, way: str = "") -> dict:
+        return {"before": _pass(out / f"heldout-{split}-{way}before"),
+                "grpo_pass^1_mean": mean_of(f"heldout_{split}_{way}grpo"),
+                "control_pass^1_mean": mean_of(f"heldout_{split}_{way}control")}
+
+    def mean_of(key: str) -> float:
+        return sum(r[key]["pass^1"] for r in seeds) / len(seeds)
+
     if splits:
-        result |= {"heldout_tasks": study.heldout_tasks, "heldout_trials": study.heldout_trials, "heldout": {
-            split: {"before": _pass(out / f"heldout-{split}-before"),
-                    "grpo_pass^1_mean": sum(r[f"heldout_{split}_grpo"]["pass^1"] for r in seeds) / len(seeds),
-                    "control_pass^1_mean": sum(r[f"heldout_{split}_control"]["pass^1"] for r in seeds) / len(seeds)}
-            for split in splits}}
+        result |= {"heldout_tasks": study.heldout_tasks, "heldout_trials": study.heldout_trials,
+                   "heldout": {split: heldout(split) for split in splits}}
+        if study.heldout_greedy:
+            result["heldout_greedy"] = {split: heldout(split, "greedy-") for split in splits}
     return result
 
 
@@ -334,6 +349,9 @@ def print_result(result: dict) -> None:
         print(f"\nheld-out {split} ({result['heldout_tasks']} tasks x {result['heldout_trials']} trials): pass^1 "
               f"{h['before']['pass^1']:.3f} before, {h['grpo_pass^1_mean']:.3f} after GRPO, "
               f"{h['control_pass^1_mean']:.3f} after control (means over seeds)")
+    for split, h in result.get("heldout_greedy", {}).items():
+        print(f"held-out {split}, greedy: pass^1 {h['before']['pass^1']:.3f} before, {h['grpo_pass^1_mean']:.3f} "
+              f"after GRPO, {h['control_pass^1_mean']:.3f} after control")
 
 if __name__ == "__main__":
     ru.run_main(main)

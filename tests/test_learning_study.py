@@ -30,8 +30,12 @@ def test_study_collects_deltas_per_seed_and_plots(tmp_path):
         write_run(tmp_path, f"control-{seed}", 0.0, curve=[0.2, 0.2])
         write_run(tmp_path, f"heldout-test-grpo-{seed}", 0.0, pass1=0.1 * (seed + 1))
         write_run(tmp_path, f"heldout-test-control-{seed}", 0.0, pass1=0.05)
+        write_run(tmp_path, f"heldout-test-greedy-grpo-{seed}", 0.0, pass1=0.2 + 0.1 * seed)
+        write_run(tmp_path, f"heldout-test-greedy-control-{seed}", 0.0, pass1=0.1)
     write_run(tmp_path, "heldout-test-before", 0.0, pass1=0.0)
-    study = learning_study.StudyArguments(seeds=[0, 1], heldout_tasks=3, output_dir=str(tmp_path))
+    write_run(tmp_path, "heldout-test-greedy-before", 0.0, pass1=0.025)
+    study = learning_study.StudyArguments(seeds=[0, 1], heldout_tasks=3, output_dir=str(tmp_path),
+                                          heldout_greedy=True)
     result = learning_study.collect(study, tmp_path, str(Path.home() / "cache" / "warm"), ["a", "b"], 5)
     assert result["start_model"] == str(Path("~") / "cache" / "warm")
     assert result["mean_delta_grpo"] == pytest.approx(((0.55 - 0.30) + (0.50 - 0.40)) / 2)
@@ -40,6 +44,9 @@ def test_study_collects_deltas_per_seed_and_plots(tmp_path):
     heldout = result["heldout"]["test"]
     assert heldout["before"]["pass^1"] == 0.0 and heldout["grpo_pass^1_mean"] == pytest.approx(0.15)
     assert heldout["control_pass^1_mean"] == pytest.approx(0.05)
+    greedy = result["heldout_greedy"]["test"]
+    assert greedy["before"]["pass^1"] == 0.025 and greedy["grpo_pass^1_mean"] == pytest.approx(0.25)
+    assert greedy["control_pass^1_mean"] == pytest.approx(0.1)
     # mean rise +0.175 >= 0.15, control -0.01 within 0.05, GRPO above the control in both seeds
     assert result["checks"] == dict.fromkeys(learning_study.checks(study, result), True)
     assert result["seeds"][0]["se"] == {"before": None, "after-grpo": None, "after-control": None}
@@ -49,8 +56,35 @@ def test_study_collects_deltas_per_seed_and_plots(tmp_path):
     study.control_runs = False
     result = learning_study.collect(study, tmp_path, "warm", ["a", "b"], 5)
     assert result["heldout"]["test"]["control_pass^1_mean"] == 0.0
+    assert result["heldout_greedy"]["test"]["control_pass^1_mean"] == 0.025
     learning_study.plot(result, tmp_path / "study.png")
     assert (tmp_path / "study.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_held_out_models_are_also_evaluated_greedily_on_request(tmp_path, monkeypatch):
+    """`--heldout_greedy true`: each held-out model gets a greedy evaluation (one trial per task) beside its sampled
+    one, in its own folder."""
+    batches = []
+    monkeypatch.setattr(learning_study, "run_jobs", lambda jobs, study: batches.append(jobs))
+    monkeypatch.setattr(learning_study, "collect", lambda *a: {})
+    for name in ("plot", "print_result"):
+        monkeypatch.setattr(learning_study, name, lambda *a: None)
+    monkeypatch.setattr(learning_study.ru, "write_atomic", lambda *a: None)
+    learning_study.main(["--model_name_or_path", "start", "--seeds", "0", "--heldout_tasks", "2",
+                         "--heldout_trials", "4", "--heldout_greedy", "true", "--control_runs", "false",
+                         "--output_dir", str(tmp_path)])
+    commands = {name: cmd for batch in batches for name, cmd, _ in batch if name.startswith("held-out")}
+    assert sorted(commands) == ["held-out test before", "held-out test greedy-before", "held-out test greedy-grpo-0",
+                                "held-out test grpo-0"]
+
+    def value(cmd, flag):
+        return cmd[cmd.index(flag) + 1]
+
+    greedy, sampled = commands["held-out test greedy-grpo-0"], commands["held-out test grpo-0"]
+    assert (value(greedy, "--greedy"), value(greedy, "--num_trials")) == ("True", "1")
+    assert (value(sampled, "--greedy"), value(sampled, "--num_trials")) == ("False", "4")
+    assert value(greedy, "--output_dir") == str(tmp_path / "heldout-test-greedy-grpo-0")
+    assert value(greedy, "--model_name_or_path") == str(tmp_path / "grpo-0")
 
 
 def test_study_needs_a_fixed_task_set(tmp_path, capsys):
