@@ -195,7 +195,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         if other.get_vocab() != tokenizer.get_vocab():
             raise SystemExit(f"error: {path!r} has another tokenizer than {args.models[0]!r}; read them apart")
         totals = read(model.eval(), episodes)
-        rows.append({"model": path, **rates(totals), **totals, "seconds": round(time.perf_counter() - start, 1)})
+        rows.append({"model": ru.shown_path(path), **rates(totals), **totals,
+                     "seconds": round(time.perf_counter() - start, 1)})
         r = rows[-1]
         names = ", ".join(f"{k} {a}/{n}" for k, (a, n) in sorted(r["copy_by_name"].items(), key=lambda x: -x[1][1]))
         print(f"{path}: agent tokens {r['agent_token_accuracy']}, copy values exact {r['copy_values_exact']} "

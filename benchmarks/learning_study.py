@@ -250,12 +250,6 @@ def _pass(path: Path) -> dict:
     return {k: v for k, v in res.items() if k.startswith("pass^")}
 
 
-def shown(path: str) -> str:
-    """A path as written into study.json: the home folder as `~`, so a study file can be shared as it is."""
-    home = str(Path.home())
-    return "~" + path[len(home):] if path.startswith(home + os.sep) else path
-
-
 def collect(study: StudyArguments, out: Path, model: str, tasks: list[str], trials: int) -> dict:
     seeds = []
     splits = study.heldout_splits if study.heldout_tasks else []
@@ -275,7 +269,7 @@ def collect(study: StudyArguments, out: Path, model: str, tasks: list[str], tria
     def mean(key):
         return sum(r[key] for r in seeds) / len(seeds)
 
-    result = {"start_model": shown(model), "config": Path(study.config).name, "tasks": tasks, "trials_per_task": trials,
+    result = {"start_model": ru.shown_path(model), "config": Path(study.config).name, "tasks": tasks, "trials_per_task": trials,
               "episodes_per_evaluation": trials * len(tasks), "temperature": 1.0, "control_runs": study.control_runs,
               "seeds": seeds, "mean_delta_grpo": mean("delta_grpo"), "mean_delta_control": mean("delta_control"),
               "mean_before": mean("before"), "mean_after_grpo": mean("after_grpo"),

@@ -272,6 +272,12 @@ def probe_environment(env_factory, row: dict) -> None:
         raise RecipeError(f"environment failed to start: {type(e).__name__}: {e}") from e
 
 
+def shown_path(path: str) -> str:
+    """A path as written into a result file: the home folder as `~`, so the file can be shared as it is."""
+    home = str(Path.home())
+    return "~" + path[len(home):] if path.startswith(home + os.sep) else path
+
+
 def write_atomic(path: Path, text: str) -> None:
     """Write to a temporary file beside `path`, then rename: readers never see half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)
