@@ -13,8 +13,9 @@ quarter, laid out as a prefix tree (the shared tokens once), with the kernel sin
 per tree part) and with the blockwise kernel forced; SDPA runs each episode alone. SDPA has no sink term, so its
 time is the floor a sink kernel is measured against: the table's ratio is sink_flex-with-sinks time over SDPA time.
 Decode also times transformers' `sdpa` attention function (its checks and output layout around the same kernel),
-the attention function a model without sinks runs instead of sink_flex. Sliding layers (`--window`) have no fused SDPA path (a dense mask
-would be S x S), so only full causal attention is timed here. Not a test: run it on an otherwise idle machine.
+the attention function a model without sinks runs instead of sink_flex. Sliding layers (`--window`) have no fused
+SDPA path (a dense mask would be S x S), so only full causal attention is timed here. Not a test: run it on an
+otherwise idle machine.
 """
 
 from __future__ import annotations
@@ -92,10 +93,22 @@ def tree_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: i
 
 
 def _row(length: int, times: dict[str, float], unit: float = 1.0, **extra) -> dict:
-    """One table row: the times (in seconds times `unit`) and each sink_flex variant's ratio to SDPA."""
-    return {"length": length, **extra, **{k: round(t * unit, 4) for k, t in times.items()},
-            "sinks_over_sdpa": round(times["sink_flex_sinks"] / times["sdpa"], 2),
-            "no_sinks_over_sdpa": round(times["sink_flex_no_sinks"] / times["sdpa"], 2)}
+    """One table row: the times (in seconds times `unit`) and each sink_flex variant's ratio to SDPA (and to
+    transformers' sdpa function, where it was timed)."""
+    ratios = {"sinks_over_sdpa": round(times["sink_flex_sinks"] / times["sdpa"], 2),
+              "no_sinks_over_sdpa": round(times["sink_flex_no_sinks"] / times["sdpa"], 2)}
+    if "transformers_sdpa" in times:
+        ratios["sinks_over_transformers_sdpa"] = round(times["sink_flex_sinks"] / times["transformers_sdpa"], 2)
+    return {"length": length, **extra, **{k: round(t * unit, 4) for k, t in times.items()}, **ratios}
+
+
+def _left_padding(batch: int, length: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Row r's first r * length // (2 * batch) keys are padding: (the 2D attention mask transformers' mask function
+    takes, the boolean [B, 1, 1, S] mask SDPA takes)."""
+    keep = torch.ones(batch, length, dtype=torch.long)
+    for r in range(batch):
+        keep[r, : r * length // (2 * batch)] = 0
+    return keep, keep.bool()[:, None, None, :]
 
 
 def decode_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: int, batch: int, steps: int = 50,
@@ -132,12 +145,7 @@ def decode_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats:
         return run
 
     module = torch.nn.Module()
-    keep, sdpa_mask = None, None
-    if padded:
-        keep = torch.ones(batch, length, dtype=torch.long)
-        for r in range(batch):
-            keep[r, : r * length // (2 * batch)] = 0
-        sdpa_mask = keep.bool()[:, None, None, :]
+    keep, sdpa_mask = _left_padding(batch, length) if padded else (None, None)
 
     def build_mask():
         if keep is None:
@@ -165,8 +173,17 @@ def decode_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats:
              "transformers_sdpa": _time(repeat(transformers_sdpa), repeats) / steps,
              "sink_flex_no_sinks": _time(repeat(lambda: ours(None)), repeats) / steps,
              "sink_flex_sinks": _time(repeat(lambda: ours(sinks)), repeats) / steps}
-    return _row(length, times, unit=1e3, batch=batch, shared_mask=shared_mask, groups=groups, padded=padded,
-                sinks_over_transformers_sdpa=round(times["sink_flex_sinks"] / times["transformers_sdpa"], 2))
+    return _row(length, times, unit=1e3, batch=batch, shared_mask=shared_mask, groups=groups, padded=padded)
+
+
+def print_decode_table(rows: list[dict]) -> None:
+    """Decode rows, with transformers' sdpa attention function beside the kernel: what a user switches from."""
+    print("| cached tokens | sdpa (no sinks) | transformers' sdpa function | sink_flex, no sinks | sink_flex, sinks "
+          "| sinks / sdpa | sinks / transformers' sdpa |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['length']} | {r['sdpa']:.3f} | {r['transformers_sdpa']:.3f} | {r['sink_flex_no_sinks']:.3f} "
+              f"| {r['sink_flex_sinks']:.3f} | {r['sinks_over_sdpa']:.2f}x | {r['sinks_over_transformers_sdpa']:.2f}x |")
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -219,13 +236,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     else:
         rows = [point(n, args.heads, args.kv_heads, args.head_dim, args.repeats) for n in args.lengths]
         print(f"{shape}, fp32, {torch.get_num_threads()} threads; fwd+bwd seconds (best of {args.repeats})")
-    if args.decode:  # beside the kernel, transformers' sdpa attention function: what a user switches from
-        print("| cached tokens | sdpa (no sinks) | transformers' sdpa function | sink_flex, no sinks | sink_flex, sinks "
-              "| sinks / sdpa | sinks / transformers' sdpa |")
-        print("|---|---:|---:|---:|---:|---:|---:|")
-        for r in rows:
-            print(f"| {r['length']} | {r['sdpa']:.3f} | {r['transformers_sdpa']:.3f} | {r['sink_flex_no_sinks']:.3f} | "
-                  f"{r['sink_flex_sinks']:.3f} | {r['sinks_over_sdpa']:.2f}x | {r['sinks_over_transformers_sdpa']:.2f}x |")
+    if args.decode:
+        print_decode_table(rows)
         print(json.dumps(rows))
         return rows
     print("| tokens | sdpa (no sinks) | sink_flex, no sinks | sink_flex, sinks | sinks / sdpa |")

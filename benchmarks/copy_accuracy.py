@@ -53,7 +53,7 @@ class Span:
     name: str  # the argument's name (of the innermost dict holding it)
     value: str
     positions: list[int]
-    source: str  # "conversation" (user messages, tool results), "prompt" (the policy and tools only) or "none"
+    source: str  # "conversation", "prompt" (the policy and tools' schemas only), "none" or "unlocated"
 
 
 def agent_runs(mask: list[int]) -> list[tuple[int, int]]:
@@ -68,40 +68,48 @@ def agent_runs(mask: list[int]) -> list[tuple[int, int]]:
     return runs
 
 
-def _leaves(value, key: str = "") -> list[tuple[str, str]]:
+def _leaves(value, key: str = "") -> list[tuple[str, object]]:
     """`(argument name, value)` of every string or number inside `value`, in JSON order."""
     if isinstance(value, dict):
         return [leaf for k, v in value.items() for leaf in _leaves(v, k)]
     if isinstance(value, list):
         return [leaf for v in value for leaf in _leaves(v, key)]
-    return [] if isinstance(value, bool) or value is None else [(key, str(value))]
+    return [] if isinstance(value, bool) or value is None else [(key, value)]
 
 
 def argument_spans(tokenizer, ids: list[int], mask: list[int], first_user: str) -> list[Span]:
-    """Every argument value inside the `<tool_call>` JSON of an agent turn, located by its characters in the turn's
-    decoded text. Decoding prefix by prefix maps characters to tokens. The conversation is the decoded text before
-    the turn from the first user message on; what comes before it is the policy prompt with the tools' schemas."""
-    spans = []
+    """Every argument value inside the `<tool_call>` JSON of an agent turn, located by its JSON text inside that
+    call in the turn's decoded text; decoding prefix by prefix maps characters to tokens (exact for ASCII, which
+    tau2's ids are). The conversation is the decoded text before the turn from the first user message on (user
+    messages, tool results and the agent's earlier turns); before it come the policy prompt and the tools' schemas.
+    A value whose JSON text is not found as written (escaped characters) is kept with source "unlocated"."""
+    spans, context = [], tokenizer.decode(ids)
+    cut = context.find(first_user)
+    if cut < 0:
+        raise ValueError("the first user message is not in the rendered episode: the chat template rewrites it, so "
+                         "the conversation cannot be told from the prompt")
     for start, end in agent_runs(mask):
         turn = ids[start:end]
         text = tokenizer.decode(turn)
         ends = [len(tokenizer.decode(turn[:i + 1])) for i in range(len(turn))]  # char end of each token
+        before = tokenizer.decode(ids[:start])
+        prompt, conversation = before[:cut], before[cut:]
         for call in TOOL_CALL.finditer(text):
             try:
                 arguments = json.loads(call.group(1)).get("arguments", {})
             except (json.JSONDecodeError, AttributeError):
                 continue
-            context, cursor = None, call.start(1)
-            for name, value in _leaves(arguments):
-                at = text.find(value, cursor)
+            cursor = call.start(1)
+            for name, raw in _leaves(arguments):
+                value, written = str(raw), json.dumps(raw)
+                quoted = isinstance(raw, str)
+                at = text.find(written, cursor, call.end(1)) if not quoted or written[1:-1] == value else -1
                 if at < 0 or not value.strip():
+                    spans.append(Span(name, value, [], "unlocated"))
                     continue
+                at += quoted  # past the opening quote
                 cursor = at + len(value)  # token i holds characters ends[i - 1] .. ends[i]
                 positions = [start + i for i, e in enumerate(ends) if e > at and (i == 0 or ends[i - 1] < cursor)]
-                if context is None:
-                    context = tokenizer.decode(ids[:start])
-                    cut = context.find(first_user)
-                    prompt, conversation = (context, "") if cut < 0 else (context[:cut], context[cut:])
                 source = "conversation" if value in conversation else "prompt" if value in prompt else "none"
                 spans.append(Span(name, value, positions, source))
     return spans
@@ -112,7 +120,8 @@ def score(logits_argmax: list[int], ids: list[int], mask: list[int], spans: list
     the model's guess for token `p + 1`."""
     right = [logits_argmax[p - 1] == ids[p] for p in range(1, len(ids))]
     agent = [right[p - 1] for p in range(1, len(ids)) if mask[p]]
-    out = {"agent_tokens": len(agent), "agent_right": sum(agent)}
+    out = {"agent_tokens": len(agent), "agent_right": sum(agent),
+           "unlocated_values": sum(s.source == "unlocated" for s in spans)}
     for kind, source in (("copy", "conversation"), ("prompt", "prompt"), ("other", "none")):
         chosen = [s for s in spans if s.source == source]
         hits = [[right[p - 1] for p in s.positions] for s in chosen]
@@ -147,8 +156,11 @@ def record(args: CopyArguments, tokenizer, eos_ids: list[int]) -> list[dict]:
     for e in solved:
         mask = [0] * len(e.prompt_ids) + list(e.env_mask)
         first_user = next(m["content"] for m in e.messages if m["role"] == "user")
-        episodes.append({"task_id": str(e.row["task_id"]), "ids": e.token_ids, "mask": mask,
-                         "spans": argument_spans(tokenizer, e.token_ids, mask, first_user)})
+        try:
+            spans = argument_spans(tokenizer, e.token_ids, mask, first_user)
+        except ValueError as error:
+            raise ru.RecipeError(f"task {e.row['task_id']!r}: {error}") from error
+        episodes.append({"task_id": str(e.row["task_id"]), "ids": e.token_ids, "mask": mask, "spans": spans})
     return episodes
 
 
@@ -185,7 +197,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
     (args,) = HfArgumentParser(CopyArguments).parse_args_into_dataclasses(argv)
     if not args.models:
-        raise SystemExit("error: --models needs at least one checkpoint")
+        raise ru.RecipeError("--models needs at least one checkpoint")
     tokenizer, eos_ids = ru.load_tokenizer(args.models[0])
     episodes = record(args, tokenizer, eos_ids)
     rows = []
@@ -193,7 +205,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         start = time.perf_counter()
         model, other, _ = ru.load_model(path, ru.check_attn_implementation(args.attn_implementation))
         if other.get_vocab() != tokenizer.get_vocab():
-            raise SystemExit(f"error: {path!r} has another tokenizer than {args.models[0]!r}; read them apart")
+            raise ru.RecipeError(f"{path!r} has another tokenizer than {args.models[0]!r}; read them apart")
         totals = read(model.eval(), episodes)
         rows.append({"model": ru.shown_path(path), **rates(totals), **totals,
                      "seconds": round(time.perf_counter() - start, 1)})
@@ -202,6 +214,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         print(f"{path}: agent tokens {r['agent_token_accuracy']}, copy values exact {r['copy_values_exact']} "
               f"({r['copy_values_right']} of {r['copy_values']}: {names}), other values exact "
               f"{r['other_values_exact']}")
+    if not any(r["copy_values"] + r["prompt_values"] + r["other_values"] for r in rows):
+        print("note: no tool-call argument was found: this checks `<tool_call>{json}</tool_call>` turns only")
     out = Path(args.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     meta = {"split": None if args.task_ids else args.split, "task_ids": [e["task_id"] for e in episodes],
@@ -211,4 +225,4 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
 
 if __name__ == "__main__":
-    main()
+    ru.run_main(main)

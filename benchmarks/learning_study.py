@@ -269,20 +269,21 @@ def collect(study: StudyArguments, out: Path, model: str, tasks: list[str], tria
     def mean(key):
         return sum(r[key] for r in seeds) / len(seeds)
 
-    result = {"start_model": ru.shown_path(model), "config": Path(study.config).name, "tasks": tasks, "trials_per_task": trials,
+    def pass1_mean(key: str) -> float:
+        return sum(r[key]["pass^1"] for r in seeds) / len(seeds)
+
+    def heldout(split: str, way: str = "") -> dict:
+        return {"before": _pass(out / f"heldout-{split}-{way}before"),
+                "grpo_pass^1_mean": pass1_mean(f"heldout_{split}_{way}grpo"),
+                "control_pass^1_mean": pass1_mean(f"heldout_{split}_{way}control")}
+
+    result = {"start_model": ru.shown_path(model), "config": Path(study.config).name, "tasks": tasks,
+              "trials_per_task": trials,
               "episodes_per_evaluation": trials * len(tasks), "temperature": 1.0, "control_runs": study.control_runs,
               "seeds": seeds, "mean_delta_grpo": mean("delta_grpo"), "mean_delta_control": mean("delta_control"),
               "mean_before": mean("before"), "mean_after_grpo": mean("after_grpo"),
               "mean_after_control": mean("after_control")}
     result["checks"] = checks(study, result)
-    def heldout(split: str, way: str = "") -> dict:
-        return {"before": _pass(out / f"heldout-{split}-{way}before"),
-                "grpo_pass^1_mean": mean_of(f"heldout_{split}_{way}grpo"),
-                "control_pass^1_mean": mean_of(f"heldout_{split}_{way}control")}
-
-    def mean_of(key: str) -> float:
-        return sum(r[key]["pass^1"] for r in seeds) / len(seeds)
-
     if splits:
         result |= {"heldout_tasks": study.heldout_tasks, "heldout_trials": study.heldout_trials,
                    "heldout": {split: heldout(split) for split in splits}}

@@ -76,6 +76,8 @@ def evaluate(a: EvalArguments) -> dict:
 
     if a.num_trials < 1 or (a.num_tasks is not None and a.num_tasks < 1):
         raise ru.RecipeError("num_trials and num_tasks must be >= 1")
+    if a.greedy and a.num_trials > 1:
+        print("note: greedy trials of a task repeat one episode unless the user simulator samples")
     dtype = ru.check_dtype(a.dtype)
     attn = ru.check_attn_implementation(a.attn_implementation)
     tasks = ru.task_set(a.domain, a.split, a.task_ids, a.num_tasks, a.task_seed)

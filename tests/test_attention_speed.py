@@ -59,8 +59,9 @@ def test_decode_steps_time_one_query_over_the_cached_keys(capsys, monkeypatch):
     assert theirs == [(3, 4, 1, 8)] * 50
     assert set(calls) == {((3, 4, 1, 8), (3, 2, 40, 8), False, False), ((3, 4, 1, 8), (3, 2, 40, 8), True, False)}
     assert len(calls) == 2 * 50 and row["batch"] == 3 and row["sdpa"] > 0
-    ratio = row["sink_flex_sinks"] / row["transformers_sdpa"]  # of the rounded times
-    assert row["sinks_over_transformers_sdpa"] == pytest.approx(ratio, abs=0.01 + ratio * 1e-3)
+    ratio = row["sink_flex_sinks"] / row["transformers_sdpa"]  # of the times rounded to 1e-4 ms
+    rounding = ratio * (5e-5 / row["transformers_sdpa"] + 5e-5 / row["sink_flex_sinks"])
+    assert row["sinks_over_transformers_sdpa"] == pytest.approx(ratio, abs=0.005 + rounding)
     assert f"| 40 | {row['sdpa']:.3f} | {row['transformers_sdpa']:.3f} |" in capsys.readouterr().out
 
 
@@ -124,7 +125,7 @@ def test_padded_decode_gives_each_row_its_padding(monkeypatch):
                                    "--head-dim", "8", "--repeats", "1", "--batch", "4"])
     assert row["padded"] and len(paddings) == 2 * 50
     assert [int((~p).sum()) for p in paddings[0]] == [0, 5, 10, 15]
-    assert all(torch.equal(m[:, 0, 0], paddings[0]) for m in sdpa_masks)
+    assert len(sdpa_masks) == 2 * 50 and all(torch.equal(m[:, 0, 0], paddings[0]) for m in sdpa_masks)
     with pytest.raises(SystemExit):
         attention_speed.main(["--padded", "--lengths", "40"])
 

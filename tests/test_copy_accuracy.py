@@ -38,15 +38,19 @@ def test_where_a_value_comes_from(tiny_checkpoint):
 
     tokenizer, _ = ru.load_tokenizer(str(tiny_checkpoint()))
     prompt = tokenizer.encode("Reasons: 'ordered by mistake' or 'no longer needed'. #W42 is an example.\n"
-                              "user: cancel #W2575533 please\n", add_special_tokens=False)
+                              "user: cancel #W2575533 please, p\n", add_special_tokens=False)
     turn = tokenizer.encode('<tool_call>\n{"name": "cancel_pending_order", "arguments": {"order_id": "#W2575533", '
-                            '"reason": "ordered by mistake", "note": "#W42", "zip": "90210"}}\n</tool_call>',
-                            add_special_tokens=False)
+                            '"reason": "ordered by mistake", "note": "#W42", "zip": "90210", "op": "p", '
+                            '"quote": "say \\"hi\\""}}\n</tool_call>', add_special_tokens=False)
     spans = ca.argument_spans(tokenizer, prompt + turn, [0] * len(prompt) + [1] * len(turn), "user: cancel")
     assert {s.value: s.source for s in spans} == {"#W2575533": "conversation", "ordered by mistake": "prompt",
-                                                  "#W42": "prompt", "90210": "none"}
-    for s in spans:
+                                                  "#W42": "prompt", "90210": "none", "p": "conversation",
+                                                  'say "hi"': "unlocated"}
+    for s in spans[:-1]:  # "p" is the value, not the p of its key "op"
         assert tokenizer.decode([(prompt + turn)[p] for p in s.positions]).strip() == s.value
+    assert ca.score(prompt + turn, prompt + turn, [0] * len(prompt) + [1] * len(turn), spans)["unlocated_values"] == 1
+    with pytest.raises(ValueError, match="first user message is not in the rendered episode"):
+        ca.argument_spans(tokenizer, prompt + turn, [0] * len(prompt) + [1] * len(turn), "user: refund")
 
 
 def test_scores_read_the_guess_for_the_next_token(episode):
@@ -70,10 +74,16 @@ def test_scores_read_the_guess_for_the_next_token(episode):
 
 def test_main_reads_every_model_and_writes_the_rates(tiny_checkpoint, tmp_path):
     path = str(tiny_checkpoint())
-    rows = ca.main(["--models", path, path, "--task_ids", "11", "--output_dir", str(tmp_path)])
+    import recipe_utils as ru
+
+    rows = ca.main(["--models", path, path, "--task_ids", "11", "88", "--output_dir", str(tmp_path)])
     saved = json.loads((tmp_path / "copy_accuracy.json").read_text())
-    assert saved["task_ids"] == ["11"] and saved["split"] is None
-    assert [r["model"] for r in saved["models"]] == [path, path]
+    assert saved["task_ids"] == ["11", "88"] and saved["split"] is None
+    assert [r["model"] for r in saved["models"]] == [ru.shown_path(path)] * 2
+    tokenizer, eos_ids = ru.load_tokenizer(path)
+    episodes = ca.record(ca.CopyArguments(task_ids=["11", "88"]), tokenizer, eos_ids)
+    assert rows[0]["copy_values"] == sum(s.source == "conversation" for e in episodes for s in e["spans"])
+    assert rows[0]["agent_tokens"] == sum(sum(e["mask"][1:]) for e in episodes)
     first, second = rows
     assert {k: v for k, v in first.items() if k != "seconds"} == {k: v for k, v in second.items() if k != "seconds"}
     assert first["agent_token_accuracy"] == round(first["agent_right"] / first["agent_tokens"], 4)
@@ -82,5 +92,7 @@ def test_main_reads_every_model_and_writes_the_rates(tiny_checkpoint, tmp_path):
 
 
 def test_no_models_is_an_error():
-    with pytest.raises(SystemExit, match="--models needs at least one checkpoint"):
+    import recipe_utils as ru
+
+    with pytest.raises(ru.RecipeError, match="--models needs at least one checkpoint"):
         ca.main(["--task_ids", "11"])
