@@ -82,7 +82,8 @@ def argument_spans(tokenizer, ids: list[int], mask: list[int], first_user: str) 
     call in the turn's decoded text; decoding prefix by prefix maps characters to tokens (exact for ASCII, which
     tau2's ids are). The conversation is the decoded text before the turn from the first user message on (user
     messages, tool results and the agent's earlier turns); before it come the policy prompt and the tools' schemas.
-    A value whose JSON text is not found as written (escaped characters) is kept with source "unlocated"."""
+    An empty value, or one whose JSON text is not found as written (escaped characters), is kept with source
+    "unlocated"."""
     spans, context = [], tokenizer.decode(ids)
     cut = context.find(first_user)
     if cut < 0:
