@@ -92,10 +92,13 @@ def argument_spans(tokenizer, ids: list[int], mask: list[int], first_user: str) 
     for start, end in agent_runs(mask):
         turn = ids[start:end]
         text = tokenizer.decode(turn)
+        calls = list(TOOL_CALL.finditer(text))
+        if not calls:  # a message to the user: nothing to locate, and no prefix to decode
+            continue
         ends = [len(tokenizer.decode(turn[:i + 1])) for i in range(len(turn))]  # char end of each token
         before = tokenizer.decode(ids[:start])
         prompt, conversation = before[:cut], before[cut:]
-        for call in TOOL_CALL.finditer(text):
+        for call in calls:
             try:
                 arguments = json.loads(call.group(1)).get("arguments", {})
             except (json.JSONDecodeError, AttributeError):

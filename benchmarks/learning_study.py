@@ -70,6 +70,11 @@ class StudyArguments:
         "help": "Skip runs and evaluations whose results are already in output_dir (resume an interrupted study)."})
 
 
+def heldout_ways(study: StudyArguments) -> list[tuple[str, int, bool]]:
+    """How each held-out model is evaluated: `(folder prefix, trials, greedy)`, sampled and, on request, greedy."""
+    return [("", study.heldout_trials, False)] + ([("greedy-", 1, True)] if study.heldout_greedy else [])
+
+
 def eval_command(study: StudyArguments, cfg, model: str, out: Path, seed: int, tasks: list[str] | None,
                  trials: int, split: str = "test", greedy: bool = False) -> list[str]:
     """Evaluate `model` on the named `tasks`, or (held-out) on the first `heldout_tasks` tasks of `split`; sampled
@@ -186,12 +191,11 @@ def main(argv: list[str] | None = None) -> dict:
           f"evaluation, start {model}", flush=True)
 
     def heldout(name: str, checkpoint: str) -> list:
-        ways = [("", study.heldout_trials, False)] + ([("greedy-", 1, True)] if study.heldout_greedy else [])
         return [(f"held-out {split} {way}{name}", eval_command(study, cfg, checkpoint,
                                                                out / f"heldout-{split}-{way}{name}", 0, None, trials,
                                                                split, greedy),
                  out / f"heldout-{split}-{way}{name}.log")
-                for split in study.heldout_splits if study.heldout_tasks for way, trials, greedy in ways]
+                for split in study.heldout_splits if study.heldout_tasks for way, trials, greedy in heldout_ways(study)]
 
     jobs = heldout("before", model)
     for s in study.seeds:
@@ -262,7 +266,7 @@ def collect(study: StudyArguments, out: Path, model: str, tasks: list[str], tria
                       "train_curve_grpo": _curve(out / f"grpo-{s}"), "train_curve_control": _curve(out / f"control-{s}")})
         for split in splits:
             control_eval = f"control-{s}" if study.control_runs else "before"
-            for way in ("", "greedy-") if study.heldout_greedy else ("",):
+            for way, _, _ in heldout_ways(study):
                 seeds[-1][f"heldout_{split}_{way}grpo"] = _pass(out / f"heldout-{split}-{way}grpo-{s}")
                 seeds[-1][f"heldout_{split}_{way}control"] = _pass(out / f"heldout-{split}-{way}{control_eval}")
 
