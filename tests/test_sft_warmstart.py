@@ -230,3 +230,21 @@ def test_sft_config_parses(path, tmp_path):
     script, args, model_args = sft_warmstart.parse_args(["--config", str(path), "--output_dir", str(tmp_path)])
     assert args.max_steps > 0 and (script.task_ids or script.split)
     assert not script.pack_episodes or args.per_device_train_batch_size > 1  # packing one episode saves nothing
+
+
+@pytest.mark.parametrize("path", [p for p in sorted((ROOT / "recipes" / "configs").glob("sft_*.yaml"))
+                                  if "use_peft: true" in p.read_text()], ids=lambda p: p.stem)
+def test_sft_lora_config_targets_every_layer_of_its_model(path, tmp_path, tiny_checkpoint):
+    """A LoRA SFT config's target modules exist in every decoder layer of the architecture it trains (SmolLM2 is a
+    Llama: the tiny Llama has its module names), and only the adapters train."""
+    from peft import get_peft_model
+    from transformers import AutoModelForCausalLM
+    from trl import get_peft_config
+
+    _, _, model_args = sft_warmstart.parse_args(["--config", str(path), "--output_dir", str(tmp_path)])
+    arch = {"smollm2": "llama"}[model_args.model_name_or_path]
+    model = AutoModelForCausalLM.from_pretrained(tiny_checkpoint(arch))
+    names = [n for n, p in get_peft_model(model, get_peft_config(model_args)).named_parameters() if p.requires_grad]
+    assert names and all("lora_" in n for n in names)
+    for target in model_args.lora_target_modules:
+        assert sum(f".{target}.lora_A" in n for n in names) == model.config.num_hidden_layers, target
