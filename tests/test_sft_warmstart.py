@@ -13,6 +13,7 @@ from pathlib import Path
 
 import gymnasium
 import pytest
+import yaml
 from transformers import AutoTokenizer
 
 import envs  # noqa: F401  (registers the ids)
@@ -233,7 +234,7 @@ def test_sft_config_parses(path, tmp_path):
 
 
 @pytest.mark.parametrize("path", [p for p in sorted((ROOT / "recipes" / "configs").glob("sft_*.yaml"))
-                                  if "use_peft: true" in p.read_text()], ids=lambda p: p.stem)
+                                  if yaml.safe_load(p.read_text()).get("use_peft")], ids=lambda p: p.stem)
 def test_sft_lora_config_targets_every_layer_of_its_model(path, tmp_path, tiny_checkpoint):
     """A LoRA SFT config's target modules exist in every decoder layer of the architecture it trains (SmolLM2 is a
     Llama: the tiny Llama has its module names), and only the adapters train."""

@@ -23,7 +23,7 @@ lora_target_modules: [q_proj, k_proj, v_proj, o_proj, gate_proj, up_proj, down_p
 output_dir: outputs/sft-smollm2-lora
 use_cpu: true
 bf16: false
-activation_checkpointing: true      # 12K-token packed rows through 30 layers: ~12 GB of activations without it
+activation_checkpointing: true      # ~8K-token packed rows through 30 layers: ~8 GB of activations without it
 seed: 0
 max_length: null                    # episodes are 7K-20K tokens; never truncate them
 max_steps: 6                        # two passes over the six episodes
