@@ -307,6 +307,40 @@ def test_batched_decode_of_a_sliding_layer_is_one_flash_call_over_the_shared_win
     torch.testing.assert_close(out.double(), ref, atol=1e-5, rtol=0)
 
 
+# name: (prefix, padded key ranges per row, the kernel that must run); 3 rows, 300 keys, window 37, one query
+BATCHED_SLIDING_DECODE = {
+    "holes before every window": (0, {0: [(100, 110)], 1: [(0, 40), (200, 230)], 2: [(0, 250)]}, "flash parts"),
+    "visible prefix real in every row, holes between": (5, {0: [(50, 60)], 1: [(100, 250)]}, "flash parts"),
+    "padding inside one row's window": (0, {1: [(280, 281)]}, "blockwise"),
+    "padding inside one row's visible prefix": (5, {2: [(0, 3)]}, "blockwise"),
+}
+
+
+@pytest.mark.parametrize("case", BATCHED_SLIDING_DECODE)
+def test_batched_sliding_decode_takes_one_flash_call_only_when_every_row_sees_the_same_keys(case, monkeypatch):
+    """The shortcut that reads only the window's (and prefix's) padding: holes elsewhere do not matter, padding that
+    a row would see does (then each row's own keys decide). Every case equals the fp64 reference."""
+    from modeling_sinkmoe.sink_flex import attention
+
+    prefix, holes, expected = BATCHED_SLIDING_DECODE[case]
+    b, h, hkv, skv, window = 3, 4, 2, 300, 37
+    q, k, v, sinks = _inputs(b, h, hkv, 1, skv, seed=17)
+    padding = torch.ones(b, skv, dtype=torch.bool)
+    for row, spans in holes.items():
+        for start, end in spans:
+            padding[row, start:end] = False
+    mask, visible = _mask_for(b, 1, skv, window, prefix, padding)
+    ran = []
+    for name in ("blockwise_attention", "flash_parts"):
+        real = getattr(attention, name)
+        monkeypatch.setattr(attention, name, lambda *a, _n=name, _f=real, **kw: ran.append(_n) or _f(*a, **kw))
+    with torch.no_grad():
+        out, _ = sink_flex_attention_forward(_Module(h, hkv), q, k, v, mask, scaling=0.3, s_aux=sinks)
+    assert ran == [{"flash parts": "flash_parts", "blockwise": "blockwise_attention"}[expected]]
+    ref = reference_attention(q, k, v, visible, sinks, scale=0.3).transpose(1, 2)
+    torch.testing.assert_close(out.double(), ref, atol=1e-5, rtol=0)
+
+
 def test_masks_that_are_not_dense_parts():
     """A band over many queries, an unrecognized mask function and a hole in the padding are not dense parts."""
     from modeling_sinkmoe.sink_flex import blocks

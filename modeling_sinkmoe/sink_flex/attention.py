@@ -35,7 +35,7 @@ from transformers import AttentionInterface, AttentionMaskInterface
 from transformers.masking_utils import bidirectional_mask_function, causal_mask_function, prepare_padding_mask
 
 from . import flex_cuda
-from .blocks import PrefixTreeBlockMask, mask_parts, same_in_every_row
+from .blocks import PrefixTreeBlockMask, batched_decode_parts, mask_parts
 from .blockwise import blockwise_attention
 from .masks import (
     SinkFlexMask,
@@ -151,7 +151,7 @@ def _dense_parts(mask, query, key):
         # 12.3-13.0 s against 13.3-13.6 s) and the one-call flash at 4K-8K cached keys (attention_speed --batch 8);
         # one flash call serves them all only when every row sees the same keys (a sliding layer's last window)
         if isinstance(mask, SinkFlexMask) and (mask.q_len, mask.kv_len) == (query.shape[2], key.shape[2]):
-            return same_in_every_row(mask_parts(mask), query.shape[0])
+            return batched_decode_parts(mask, query.shape[0])
         return None
     if isinstance(mask, SinkFlexMask) and (mask.q_len, mask.kv_len) == (query.shape[2], key.shape[2]):
         return mask_parts(mask)
@@ -172,6 +172,20 @@ def _plain_causal(parts, query) -> bool:
     computes, without a decode step's few queries."""
     return query.shape[2] > DECODE_MAX_QUERIES and all(
         len(spans) == 1 and spans[0][:2] == (q0, q1) for _, q0, q1, spans in parts)
+
+
+def _fused(query, key, value, mask, scale: float, sinks, needs_grad: bool) -> torch.Tensor | None:
+    """``[B, H, S, D]`` from a fused kernel (:mod:`.sdpa`) when the call can take one, else None."""
+    layout = None if needs_grad else current_shared_prefix()
+    fp32_cpu = flash_parts_supported(query, key, value, sinks)
+    if layout is not None and _reads_shared_prefix(mask, query, key, layout) and fp32_cpu:
+        return flash_shared_prefix(query, key, value, mask, layout, scale, sinks)
+    parts = _dense_parts(mask, query, key)
+    if parts is None:
+        return None
+    if sinks is None and _plain_causal(parts, query):
+        return sdpa_causal(query, key, value, parts, scale)
+    return flash_parts(query, key, value, parts, scale, sinks) if fp32_cpu else None
 
 
 def sink_flex_attention_forward(
@@ -203,20 +217,14 @@ def sink_flex_attention_forward(
         raise ValueError(f"sink_flex: s_aux must have one sink logit per query head, got shape {tuple(s_aux.shape)}")
     scale = query.shape[-1] ** -0.5 if scaling is None else scaling
     mask = to_mask(attention_mask, module, query, key, sliding_window)
-    needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (query, key, value, s_aux))
+    needs_grad = torch.is_grad_enabled() and (query.requires_grad or key.requires_grad or value.requires_grad or (
+        s_aux is not None and s_aux.requires_grad))
     choice = _kernel_choice(module)
     kernel = select_kernel(choice, query, needs_grad)
-
-    # a forced kernel runs as forced
-    layout = current_shared_prefix() if choice == "auto" and not needs_grad else None
-    if layout is not None and _reads_shared_prefix(mask, query, key, layout) and flash_parts_supported(
-            query, key, value, s_aux):
-        return flash_shared_prefix(query, key, value, mask, layout, scale, s_aux).transpose(1, 2).contiguous(), None
-    parts = _dense_parts(mask, query, key) if choice == "auto" else None
-    if parts is not None and s_aux is None and _plain_causal(parts, query):
-        return sdpa_causal(query, key, value, parts, scale).transpose(1, 2).contiguous(), None
-    if parts is not None and flash_parts_supported(query, key, value, s_aux):
-        return flash_parts(query, key, value, parts, scale, s_aux).transpose(1, 2).contiguous(), None
+    if choice == "auto":  # a forced kernel runs as forced
+        out = _fused(query, key, value, mask, scale, s_aux, needs_grad)
+        if out is not None:
+            return out.transpose(1, 2).contiguous(), None
     if kernel == "flex" and not isinstance(mask, torch.Tensor):
         out = _flex(query, key, value, mask, scale, s_aux)
     else:

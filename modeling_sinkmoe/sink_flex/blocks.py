@@ -19,6 +19,7 @@ from torch.nn.attention.flex_attention import BlockMask
 from .masks import SinkFlexMask, prefix_tree_mask, real_spans
 
 __all__ = [
+    "batched_decode_parts",
     "Plan",
     "block_mask_structure",
     "block_structure",
@@ -33,7 +34,6 @@ __all__ = [
     "structure",
     "tile_kinds",
     "mask_parts",
-    "same_in_every_row",
     "tree_parts",
     "with_sink_block",
 ]
@@ -267,9 +267,32 @@ def _mask_parts(mask: SinkFlexMask) -> Parts | None:
     return parts
 
 
-def same_in_every_row(parts: Parts | None, batch_size: int) -> Parts | None:
-    """``parts`` as one part over every row when each row has the same queries and key spans (a batched decode step
-    of a sliding layer: every row's window is the same last keys), else None."""
+def batched_decode_parts(mask: SinkFlexMask, batch_size: int) -> Parts | None:
+    """A batched decode step as one part over every row when each row sees the same keys, else None.
+
+    A sliding layer's step sees every row's last window (and the first ``prefix`` keys): when those keys are real in
+    every row, the part follows from the lengths, without each row's span of real keys (a host sync over the whole
+    padding mask, most of such a step's time). Otherwise the rows must have the same padding for their parts to
+    match. Cached on the mask (its layers share it)."""
+    if ("decode parts", batch_size) not in mask.cache:
+        mask.cache[("decode parts", batch_size)] = _batched_decode_parts(mask, batch_size)
+    return mask.cache[("decode parts", batch_size)]
+
+
+def _batched_decode_parts(mask: SinkFlexMask, batch_size: int) -> Parts | None:
+    window, kv_len, q_offset = mask.window, mask.kv_len, mask.q_offset
+    one_query = mask.analytic and not mask.kv_offset and mask.q_len == 1 and q_offset + 1 == kv_len
+    if one_query and window is not None and window < kv_len:
+        low = q_offset - window + 1
+        prefix = min(mask.prefix, low)
+        spans = ([(0, prefix, False)] if prefix > 0 else []) + [(low, kv_len, False)]
+        seen = mask.padding is None or bool(mask.padding[:, low:].all()) and (
+            prefix == 0 or bool(mask.padding[:, :prefix].all()))
+        if seen:
+            return [(_EVERY_ROW, 0, 1, spans)]
+    if mask.padding is not None and not bool((mask.padding == mask.padding[:1]).all()):
+        return None  # rows padded differently: each sees other keys
+    parts = mask_parts(mask)
     if parts and len(parts) == 1 and parts[0][0] == _EVERY_ROW:  # no padding: already one part
         return parts
     if not parts or len(parts) != batch_size or any(part[1:] != parts[0][1:] for part in parts):

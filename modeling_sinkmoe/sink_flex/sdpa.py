@@ -97,7 +97,7 @@ def _parts_forward(query, key, value, sinks, scale: float, parts: Parts):
             out[rows, :, q0:q1], lse[rows, :, q0:q1] = _attend(query, key, value, rows, q0, q1, spans, scale)
     if sinks is None:
         return out, lse, None
-    w = torch.sigmoid(lse - sinks[:, None])
+    w = (lse - sinks.unsqueeze(-1)).sigmoid_()
     return out.mul_(w.unsqueeze(-1)), lse, w  # out is this function's own (a kernel's or a merge's result)
 
 
@@ -152,7 +152,7 @@ def flash_shared_prefix(query, key, value, mask: SinkFlexMask, layout: SharedPre
         lse[rows] = total
     if sinks is None:
         return out
-    return out.mul_(torch.sigmoid(lse - sinks[:, None]).unsqueeze(-1))
+    return out.mul_((lse - sinks.unsqueeze(-1)).sigmoid_().unsqueeze(-1))
 
 
 def _own_key_biases(mask: SinkFlexMask, layout: SharedPrefix, device) -> list:
