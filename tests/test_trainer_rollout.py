@@ -12,6 +12,7 @@ from transformers import AutoTokenizer
 
 from envs import ToyToolEnv
 from trainer import MultiTurnGRPOConfig
+from trainer.metrics import episode_record
 from trainer.rendering import ChatRenderer
 from trainer.rollout import RolloutWorker
 
@@ -144,12 +145,20 @@ def test_episode_token_budget_bounds_the_sequence(tokenizer, tmp_path):
                             max_turns=50, max_episode_tokens=400, max_new_tokens_per_turn=32)
     (e,) = worker.run([{"task_id": "t"}])
     assert e.reason == "max_episode_tokens" and len(e) <= 400 and e.turns > 1
+    # the cut reply's text is kept for the record (it never reached the env), and only what fitted
+    cut = e.completion_ids[len(e.completion_ids) - e.env_mask[::-1].index(0):]
+    assert e.unsent_reply == tokenizer.decode(cut, skip_special_tokens=True) and cut
+    assert ("word " * 20).startswith(e.unsent_reply)
+    assert all(m.get("content") != e.unsent_reply for m in e.messages)
 
 
 def test_model_that_never_emits_eos(tokenizer, tmp_path):
     worker, _ = make_worker(tokenizer, DualControlEnv, ["no end of turn here"], tmp_path)
     (e,) = worker.run([{"task_id": "t"}])
     assert (e.reason, e.reward, e.turns) == ("max_new_tokens_per_turn", 0.0, 1)
+    # the cut reply is not in the messages (the env never got it), but the episode's record keeps its text
+    assert [m["role"] for m in e.messages] == ["system", "user"]
+    assert episode_record(e, 0, "eval", 0)["unsent_reply"] == "no end of turn here"
     # "continue": the turn is closed with an end-of-turn token that carries no loss, and the text is the action.
     worker, _ = make_worker(tokenizer, DualControlEnv, ["no end of turn here"], tmp_path, turn_truncation="continue")
     (e,) = worker.run([{"task_id": "t"}])

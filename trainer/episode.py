@@ -41,6 +41,9 @@ class Episode:
     reason: str | None = None
     error: str | None = None
     graded: bool = False  # the env ended the episode and graded it
+    # the text of the last reply when a token budget cut it before it reached the env (not in `messages`, which
+    # holds what the env was sent): kept so that a record shows what the policy wrote
+    unsent_reply: str | None = None
 
     def __len__(self) -> int:
         return len(self.prompt_ids) + len(self.completion_ids)

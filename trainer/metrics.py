@@ -65,7 +65,7 @@ def episode_record(e: Episode, step: int, mode: str, process_index: int) -> dict
         "error": e.error, "turns": e.turns, "tool_calls": tool_calls(e), "reward_info": e.info.get("reward_info"),
         "invalid_actions": e.info.get("invalid_actions"), "prompt_tokens": len(e.prompt_ids),
         "agent_tokens": e.agent_tokens, "context_tokens": len(e) - e.agent_tokens, "user_usage": user_usage(e),
-        "messages": e.messages,
+        "messages": e.messages, "unsent_reply": e.unsent_reply,
     }
 
 

@@ -173,11 +173,13 @@ class RolloutWorker:
         room = self.budget.max_episode_tokens - len(e)
         if len(ids) > room:
             e.add_sampled(ids[:room], None if logprobs is None else logprobs[:room])
+            e.unsent_reply = self.renderer.tokenizer.decode(ids[:room], skip_special_tokens=True)
             e.finish("max_episode_tokens")
             return None
         e.add_sampled(ids, logprobs)
         e.closed = bool(ids) and ids[-1] in self.renderer.end_of_turn_ids
         if not e.closed and self.budget.turn_truncation == "end":
+            e.unsent_reply = self.renderer.tokenizer.decode(ids, skip_special_tokens=True)
             e.finish("max_new_tokens_per_turn")
             return None
         try:
