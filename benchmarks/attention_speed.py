@@ -5,6 +5,7 @@
     python benchmarks/attention_speed.py --decode --batch 16 --groups 2 --shared-mask --lengths 8192
     python benchmarks/attention_speed.py --decode --batch 8 --padded --shared-mask --lengths 1024 8192
     python benchmarks/attention_speed.py --tree --lengths 2048 8192
+    python benchmarks/attention_speed.py --window 128 --lengths 2048 8192 --heads 8 --kv-heads 8 --head-dim 64
 
 One forward + backward of the attention function alone (q/k/v require grad, the loss is sum(out^2)) per point, best
 of `--repeats`, fp32; with `--decode`, one decode step instead (one query over the cached keys, no grad, the mean of
@@ -13,9 +14,10 @@ quarter, laid out as a prefix tree (the shared tokens once), with the kernel sin
 per tree part) and with the blockwise kernel forced; SDPA runs each episode alone. SDPA has no sink term, so its
 time is the floor a sink kernel is measured against: the table's ratio is sink_flex-with-sinks time over SDPA time.
 Decode also times transformers' `sdpa` attention function (its checks and output layout around the same kernel),
-the attention function a model without sinks runs instead of sink_flex. Sliding layers (`--window`) have no fused
-SDPA path (a dense mask would be S x S), so only full causal attention is timed here. Not a test: run it on an
-otherwise idle machine.
+the attention function a model without sinks runs instead of sink_flex. With `--window W`, fwd+bwd of a sliding
+layer instead: sink_flex (the flash kernel on band parts) against its blockwise kernel; SDPA has no sliding path
+(a dense mask would be S x S), so its full causal time is printed beside them. Not a test: run it on an otherwise
+idle machine.
 """
 
 from __future__ import annotations
@@ -57,6 +59,35 @@ def point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: int, s
     times = {"sdpa": _time(sdpa, repeats), "sink_flex_no_sinks": _time(lambda: ours(None), repeats),
              "sink_flex_sinks": _time(lambda: ours(sinks), repeats)}
     return _row(length, times)
+
+
+def window_point(length: int, window: int, heads: int, kv_heads: int, head_dim: int, repeats: int,
+                 seed: int = 0) -> dict:
+    """fwd+bwd of a sliding layer's row (causal, `window` keys per query): sink_flex with and without sinks (kernel
+    choice auto: the flash kernel on band parts), with sinks on the blockwise kernel, and SDPA's full causal
+    attention without sinks (a window reads fewer keys, so SDPA here is an upper bound, not a floor)."""
+    from modeling_sinkmoe import sink_flex
+
+    g = torch.Generator().manual_seed(seed)
+    q, k, v = (torch.randn(1, h, length, head_dim, generator=g).requires_grad_() for h in (heads, kv_heads, kv_heads))
+    sinks = torch.randn(heads, generator=g).requires_grad_()
+    scale = head_dim**-0.5
+
+    def ours(s_aux, kernel="auto"):
+        layer = torch.nn.Module()
+        layer.config = SimpleNamespace(sink_flex_kernel=kernel)
+        out, _ = sink_flex.sink_flex_attention_forward(layer, q, k, v, None, scaling=scale, s_aux=s_aux,
+                                                       sliding_window=window)
+        out.square().sum().backward()
+
+    def sdpa():
+        F.scaled_dot_product_attention(q, k, v, is_causal=True, scale=scale,
+                                       enable_gqa=heads != kv_heads).square().sum().backward()
+
+    times = {"sdpa": _time(sdpa, repeats), "sink_flex_no_sinks": _time(lambda: ours(None), repeats),
+             "sink_flex_sinks": _time(lambda: ours(sinks), repeats),
+             "blockwise_sinks": _time(lambda: ours(sinks, "blockwise"), repeats)}
+    return _row(length, times, window=window)
 
 
 def tree_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: int, seed: int = 0) -> dict:
@@ -204,6 +235,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                              "inside sink_flex.shared_prefix (0: none)")
     parser.add_argument("--padded", action="store_true",
                         help="with --decode: rows left-padded by different amounts (0 to half the keys)")
+    parser.add_argument("--window", type=int, default=None,
+                        help="time a sliding layer with this window (fwd+bwd) instead, and its blockwise kernel")
     args = parser.parse_args(argv)
     if args.heads % args.kv_heads or min(args.lengths) < 1 or args.repeats < 1 or args.batch < 1:
         parser.error("heads must be a multiple of kv-heads; lengths, repeats and batch must be >= 1")
@@ -211,6 +244,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         parser.error("--groups needs --decode and must divide --batch")
     if args.padded and (not args.decode or args.groups):
         parser.error("--padded needs --decode and no --groups")
+    if args.window is not None and (args.window < 1 or args.decode or args.tree):
+        parser.error("--window must be >= 1 and goes without --decode and --tree")
     shape = f"heads {args.heads} / kv {args.kv_heads}, head_dim {args.head_dim}"
     if args.decode:
         rows = [decode_point(n, args.heads, args.kv_heads, args.head_dim, args.repeats, args.batch,
@@ -220,6 +255,19 @@ def main(argv: list[str] | None = None) -> list[dict]:
               f"(best of {args.repeats}; mask {'built once' if args.shared_mask else 'built every call'}"
               f"{f'; {args.groups} groups sharing 3/4 of their keys' if args.groups else ''}"
               f"{'; rows left-padded by 0 to 1/2 of the keys' if args.padded else ''})")
+    elif args.window is not None:
+        rows = [window_point(n, args.window, args.heads, args.kv_heads, args.head_dim, args.repeats)
+                for n in args.lengths]
+        print(f"{shape}, window {args.window}, fp32, {torch.get_num_threads()} threads; fwd+bwd seconds (best of "
+              f"{args.repeats}); SDPA: full causal, no sinks")
+        print("| tokens | sdpa, full causal | sink_flex, no sinks | sink_flex, sinks | blockwise, sinks | "
+              "blockwise / sink_flex |")
+        print("|---|---:|---:|---:|---:|---:|")
+        for r in rows:
+            print(f"| {r['length']} | {r['sdpa']:.3f} | {r['sink_flex_no_sinks']:.3f} | {r['sink_flex_sinks']:.3f} | "
+                  f"{r['blockwise_sinks']:.3f} | {r['blockwise_sinks'] / r['sink_flex_sinks']:.2f}x |")
+        print(json.dumps(rows))
+        return rows
     elif args.tree:
         rows = [tree_point(n, args.heads, args.kv_heads, args.head_dim, args.repeats) for n in args.lengths]
         print(f"{shape}, fp32, {torch.get_num_threads()} threads; fwd+bwd seconds (best of {args.repeats}); two "

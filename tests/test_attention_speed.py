@@ -149,3 +149,27 @@ def test_tree_mode_times_a_packed_row_on_both_kernels(capsys, monkeypatch):
                      (112, "PrefixTreeBlockMask", True, "blockwise")]
     assert all(row[k] > 0 for k in ("sdpa", "sink_flex_sinks", "blockwise_sinks"))
     assert f"| 64 (112) | {row['sdpa']:.3f} |" in capsys.readouterr().out
+
+
+def test_window_mode_times_a_sliding_layer_on_both_kernels(capsys, monkeypatch):
+    """`--window`: sink_flex gets the window (auto kernel: flash on band parts) and the forced blockwise kernel, with
+    gradients; the table prints both."""
+    from modeling_sinkmoe import sink_flex
+    from modeling_sinkmoe.sink_flex import attention
+
+    calls, real = [], sink_flex.sink_flex_attention_forward
+    ran, real_blockwise = [], attention.blockwise_attention
+
+    def spy(module, q, k, v, mask, s_aux=None, **kwargs):
+        calls.append((kwargs.get("sliding_window"), s_aux is not None, module.config.sink_flex_kernel))
+        return real(module, q, k, v, mask, s_aux=s_aux, **kwargs)
+
+    monkeypatch.setattr(sink_flex, "sink_flex_attention_forward", spy)
+    monkeypatch.setattr(attention, "blockwise_attention", lambda *a, **kw: ran.append(1) or real_blockwise(*a, **kw))
+    (row,) = attention_speed.main(["--window", "16", "--lengths", "100", "--heads", "4", "--kv-heads", "2",
+                                   "--head-dim", "8", "--repeats", "1"])
+    assert calls == [(16, False, "auto"), (16, True, "auto"), (16, True, "blockwise")]
+    assert len(ran) == 1  # only the forced run is blockwise
+    assert row["window"] == 16 and f"| 100 | {row['sdpa']:.3f} |" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        attention_speed.main(["--window", "16", "--decode"])

@@ -64,8 +64,11 @@ def test_recompute_reuses_attention_and_gradients_do_not_change(arch, rows, monk
     plain = _loss_and_grads(model, ids, masks, {"use_reentrant": False})
     counts = _count_kernel_forwards(monkeypatch)
     kept = _loss_and_grads(model, ids, masks, {"use_reentrant": False, "context_fn": keep_attention})
-    # one full and one sliding layer, each computed once: in the forward, not again in the recompute
-    assert counts == {"flash parts": 1, "blockwise": 1}
+    # one full and one sliding layer, each computed once: in the forward, not again in the recompute (a causal row's
+    # sliding band is flash parts too, but not with a visible prefix, nor a prefix tree whose window bites)
+    band = rows == "causal" and not getattr(model.config, "visible_prefix_length", 0)
+    once = {"flash parts": 2, "blockwise": 0} if band else {"flash parts": 1, "blockwise": 1}
+    assert counts == once
     for got in (plain, kept):
         torch.testing.assert_close(got[0], want[0], rtol=0, atol=1e-6)
         assert got[1].keys() == want[1].keys()
@@ -73,7 +76,7 @@ def test_recompute_reuses_attention_and_gradients_do_not_change(arch, rows, monk
             torch.testing.assert_close(got[1][name], want[1][name], rtol=1e-5, atol=1e-6, msg=name)
     counts.update({"flash parts": 0, "blockwise": 0})
     _loss_and_grads(model, ids, masks, {"use_reentrant": False})
-    assert counts == {"flash parts": 2, "blockwise": 2}  # plain checkpointing computes attention twice
+    assert counts == {k: 2 * n for k, n in once.items()}  # plain checkpointing computes attention twice
 
 
 def test_keep_attention_is_inert_outside_a_checkpoint_and_serializable():

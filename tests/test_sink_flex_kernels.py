@@ -258,7 +258,14 @@ DENSE_PARTS = {
     "decode, sliding window + visible prefix, left padding": (2, 4, 2, 1, 300, 37, 5, 23),
     "decode, sliding window, MQA": (1, 4, 1, 1, 300, 37, 0, 0),
     "window covering the keys, visible prefix": (2, 4, 2, 300, 300, 400, 3, 9),
+    "sliding window over every query (band parts)": (1, 4, 2, 300, 300, 37, 0, 0),
+    "sliding window over every query, left padding": (2, 4, 2, 300, 300, 37, 0, 23),
+    "sliding window, window longer than a band chunk": (1, 4, 2, 300, 300, 100, 0, 0),
+    "prefill after a cache, sliding window, left padding": (2, 8, 2, 50, 300, 37, 0, 23),
 }
+# one part per row when rows differ; a band, one per chunk of 64 queries (blocks.BAND_CHUNK), once for every row when
+# each row's windows hold real keys only (the prefill after a cache)
+PART_COUNTS = dict(zip(DENSE_PARTS, [2, 2, 2, 1, 2, 5, 10, 5, 1], strict=True))
 
 
 @pytest.mark.parametrize("with_sinks", [True, False], ids=["sinks", "no-sinks"])
@@ -274,7 +281,7 @@ def test_dense_parts_on_the_cpu_flash_kernel_match_the_reference_with_every_grad
     sinks = sinks if with_sinks else None
     mask, visible = _mask_for(b, sq, skv, window, prefix, _padding(b, skv, left))
     parts = blocks.mask_parts(mask)
-    assert parts is not None and len(parts) == (b if left else 1)  # one part per row when rows differ
+    assert parts is not None and len(parts) == PART_COUNTS[case]
     scale = 0.8 * D**-0.5
     out = sdpa.flash_parts(q, k, v, parts, scale, sinks)
     rows = _valid_rows(visible)
@@ -304,6 +311,16 @@ def test_batched_decode_of_a_sliding_layer_is_one_flash_call_over_the_shared_win
         out, _ = sink_flex_attention_forward(_Module(h, hkv), q, k, v, mask, scaling=0.3, s_aux=sinks)
     assert calls == [[(slice(None), 0, 1, [(skv - window, skv, False)])]]
     ref = reference_attention(q, k, v, visible, sinks, scale=0.3).transpose(1, 2)
+    torch.testing.assert_close(out.double(), ref, atol=1e-5, rtol=0)
+
+
+def test_a_short_sliding_row_without_sinks_keeps_its_window():
+    """A row shorter than a band chunk is one band part over its own keys, which looks like plain causal attention
+    but is not: it must not reach SDPA's ``is_causal`` (that would drop the window)."""
+    q, k, v, _ = _inputs(1, 4, 2, 50, 50, seed=5)
+    mask, visible = _mask_for(1, 50, 50, 20, 0, None)
+    out, _ = sink_flex_attention_forward(_Module(4, 2), q, k, v, mask, scaling=0.3)
+    ref = reference_attention(q, k, v, visible, None, scale=0.3).transpose(1, 2)
     torch.testing.assert_close(out.double(), ref, atol=1e-5, rtol=0)
 
 
@@ -342,11 +359,11 @@ def test_batched_sliding_decode_takes_one_flash_call_only_when_every_row_sees_th
 
 
 def test_masks_that_are_not_dense_parts():
-    """A band over many queries, an unrecognized mask function and a hole in the padding are not dense parts."""
+    """A band with a visible prefix, an unrecognized mask function and a hole in the padding are not dense parts."""
     from modeling_sinkmoe.sink_flex import blocks
 
-    assert blocks.mask_parts(_mask_for(1, 300, 300, 37, 0, None)[0]) is None
-    assert blocks.mask_parts(_mask_for(1, 3, 300, 37, 0, None)[0]) is None
+    assert blocks.mask_parts(_mask_for(1, 300, 300, 37, 4, None)[0]) is None
+    assert blocks.mask_parts(_mask_for(1, 3, 300, 37, 4, None)[0]) is None
     holes = torch.ones(1, 300, dtype=torch.bool)
     holes[0, 100] = False
     assert blocks.mask_parts(SinkFlexMask(1, 300, 300, 0, 0, None, 0, holes, None)) is None
@@ -390,8 +407,9 @@ KERNEL_CHOICE = {
     "causal, no sinks": ((None, 0, 0, 300, 2), False, torch.float32, "sdpa"),
     "left padding, sinks": ((None, 0, 9, 300, 2), True, torch.float32, "flash parts"),
     "window covering the row, sinks": ((300, 0, 0, 300, 2), True, torch.float32, "flash parts"),
-    "sliding window, sinks": ((37, 0, 0, 300, 2), True, torch.float32, "blockwise"),
-    "sliding window, no sinks": ((37, 0, 0, 300, 2), False, torch.float32, "blockwise"),
+    "sliding window, sinks": ((37, 0, 0, 300, 2), True, torch.float32, "flash parts"),
+    "sliding window, no sinks": ((37, 0, 0, 300, 2), False, torch.float32, "flash parts"),
+    "sliding window, left padding, sinks": ((37, 0, 9, 300, 2), True, torch.float32, "flash parts"),
     "sliding window + visible prefix, sinks": ((37, 4, 0, 300, 2), True, torch.float32, "blockwise"),
     "prefill after a cache (50 queries), left padding, sinks": ((None, 0, 9, 50, 2), True, torch.float32,
                                                                 "flash parts"),
@@ -399,7 +417,9 @@ KERNEL_CHOICE = {
     "decode (3 queries), batch 1, no sinks": ((None, 0, 0, 3, 1), False, torch.float32, "flash parts"),
     "decode (1 query), batch 1, sliding window + visible prefix, sinks": ((37, 4, 0, 1, 1), True, torch.float32,
                                                                           "flash parts"),
-    "decode (3 queries), batch 1, sliding window, sinks": ((37, 0, 0, 3, 1), True, torch.float32, "blockwise"),
+    "decode (3 queries), batch 1, sliding window, sinks": ((37, 0, 0, 3, 1), True, torch.float32, "flash parts"),
+    "decode (3 queries), batch 1, sliding window + visible prefix, sinks": ((37, 4, 0, 3, 1), True, torch.float32,
+                                                                           "blockwise"),
     "decode (1 query), batch 2, left padding, sinks": ((None, 0, 9, 1, 2), True, torch.float32, "blockwise"),
     "decode (1 query), batch 2, sliding window past the padding, sinks": ((37, 0, 9, 1, 2), True, torch.float32,
                                                                           "flash parts"),

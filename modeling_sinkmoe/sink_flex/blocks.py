@@ -19,6 +19,8 @@ from torch.nn.attention.flex_attention import BlockMask
 from .masks import SinkFlexMask, prefix_tree_mask, real_spans
 
 __all__ = [
+    "Band",
+    "band_parts",
     "batched_decode_parts",
     "Plan",
     "block_mask_structure",
@@ -194,9 +196,37 @@ def plan_for(mask: SinkFlexMask, q_block: int, kv_block: int, kv_chunk: int) -> 
 
 # Attention as dense parts, for kernels that run each part as one dense call and merge them by lse: for each
 # segment of queries, (batch rows, first query, end query, [(first key, end key, causal), ...]). ``causal`` is
-# top-left aligned, as the kernels' is: query q0 + i sees keys up to k0 + i.
-Parts = list[tuple[slice, int, int, list[tuple[int, int, bool]]]]
+# top-left aligned, as the kernels' is: query q0 + i sees keys up to k0 + i. A :class:`Band` in its place is a
+# sliding window's band: query q0 + i sees key k0 + j iff ``offset - window < j - i <= offset``.
+Parts = list[tuple[slice, int, int, list[tuple[int, int, "bool | Band"]]]]
 _EVERY_ROW = slice(None)
+
+
+class Band(tuple):
+    """``(offset, window)`` of a band span (see ``Parts``): a chunk of queries over its window's keys."""
+
+    @property
+    def offset(self) -> int:
+        return self[0]
+
+    @property
+    def window(self) -> int:
+        return self[1]
+
+
+# Queries per band part: a part reads (chunk + window - 1) keys per query where the band needs only `window`, and
+# each part is one kernel call. Measured on this project's CPU (see README, sink_flex section).
+BAND_CHUNK = 64
+
+
+def band_parts(row: slice, start: int, first: int, end: int, window: int, q_offset: int) -> Parts:
+    """The queries ``[first, end)`` of a row whose real keys are ``[start, end)`` under a sliding window, as band
+    parts of ``BAND_CHUNK`` queries each, positions local (``q_offset``: the position of query 0)."""
+    parts: Parts = []
+    for c0 in range(first, end, BAND_CHUNK):
+        c1, k0 = min(c0 + BAND_CHUNK, end), max(start, c0 - window + 1)
+        parts.append((row, c0 - q_offset, c1 - q_offset, [(k0, c1, Band((c0 - k0, window)))]))
+    return parts
 
 
 def tree_parts(reach: torch.Tensor) -> Parts:
@@ -232,8 +262,9 @@ def tree_parts(reach: torch.Tensor) -> Parts:
 def mask_parts(mask: SinkFlexMask) -> Parts | None:
     """An analytic mask whose queries are its last keys (training, prefill after a cache, decode) as dense parts, or
     None: each row's real keys before its first real query in full, then the queries' own keys causally. A window
-    shorter than the keys leaves a band, which is dense only for a single query (decode): its window, and the
-    visible prefix before it. Cached on the mask (its layers share it)."""
+    shorter than the keys leaves a band: for a single query (decode) its window and the visible prefix before it;
+    for more, chunks of queries over their windows' keys (:func:`band_parts`; not with a visible prefix, whose keys
+    a chunk's band would cut). Cached on the mask (its layers share it)."""
     if "parts" not in mask.cache:
         mask.cache["parts"] = _mask_parts(mask)
     return mask.cache["parts"]
@@ -242,7 +273,10 @@ def mask_parts(mask: SinkFlexMask) -> Parts | None:
 def _mask_parts(mask: SinkFlexMask) -> Parts | None:
     q_len, kv_len, q_offset = mask.q_len, mask.kv_len, mask.q_offset
     window = mask.window if mask.window is not None and mask.window < kv_len else None  # else it never bites
-    if not mask.analytic or mask.kv_offset or q_offset + q_len != kv_len or (window is not None and q_len != 1):
+    if not mask.analytic or mask.kv_offset or q_offset + q_len != kv_len:
+        return None
+    band = window is not None and q_len > 1
+    if band and mask.prefix:  # prefix keys inside a chunk's band would be cut by its window
         return None
     rows = [(_EVERY_ROW, 0, kv_len)]
     if mask.padding is not None:
@@ -254,6 +288,9 @@ def _mask_parts(mask: SinkFlexMask) -> Parts | None:
         first = max(start, q_offset)  # the first real query's position
         if first >= end:
             continue
+        if band:
+            parts += band_parts(row, start, first, end, window, q_offset)
+            continue
         if window is None and end - first == 1:  # one real query: it sees every real key
             spans = [(start, end, False)]
         elif window is None:
@@ -264,6 +301,10 @@ def _mask_parts(mask: SinkFlexMask) -> Parts | None:
             spans = [(start, min(mask.prefix, low), False)] if min(mask.prefix, low) > start else []
             spans.append((low, q_offset + 1, False))
         parts.append((row, first - q_offset, end - q_offset, spans))
+    if band and len(rows) > 1:
+        per_row = [[part[1:] for part in parts if part[0] == row] for row, _, _ in rows]
+        if all(row_parts == per_row[0] for row_parts in per_row):  # every row's band reads real keys only
+            return [(_EVERY_ROW, *part) for part in per_row[0]]
     return parts
 
 

@@ -1,17 +1,19 @@
 """The fused kernels of ``sink_flex``: PyTorch's SDPA for plain causal attention over each row's real tokens, and
 PyTorch's CPU flash kernel for attention given as dense parts (:mod:`.blocks`: causal training rows, prefill after a
-cache, decode, prefix trees) and for batched decode over shared prompts (:mod:`.shared`), merged and sink-rescaled
-from the kernel's own log-sum-exp.
+cache, decode, a sliding window's band, prefix trees) and for batched decode over shared prompts (:mod:`.shared`),
+merged and sink-rescaled from the kernel's own log-sum-exp.
 
 Exact, and memory linear in S. Which calls may take them is the dispatcher's decision (:mod:`.attention`); masks
-that are not a few dense parts (a sliding window's band over many queries, prefix trees with one) never reach here.
+that are not dense parts (a band with a visible prefix, prefix trees with a window) never reach here.
 """
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
-from .blocks import Parts
+from .blocks import Band, Parts
 from .checkpointing import kept_or_computed
 from .masks import SinkFlexMask
 from .shared import SharedPrefix
@@ -54,7 +56,7 @@ class FlashPartsCPU(torch.autograd.Function):
                 keys = (rows, slice(None), slice(k0, k1))
                 dq_part, dk_part, dv_part = _flash_backward(
                     grad_out[queries], query[queries], key[keys], value[keys], final[queries], lse[queries], 0.0,
-                    causal, scale=ctx.scale)
+                    **_kind(causal, q1 - q0, k1 - k0, query), scale=ctx.scale)
                 dq[queries] += dq_part
                 dk[keys] += dk_part
                 dv[keys] += dv_part
@@ -68,11 +70,28 @@ def _keys(key, value, rows: slice, k0: int, k1: int):
     return key[rows, :, k0:k1], value[rows, :, k0:k1]
 
 
+def _kind(causal, queries: int, keys: int, like: torch.Tensor) -> dict:
+    """A span's ``is_causal`` (and, for a :class:`.blocks.Band`, its ``attn_mask``) as the flash kernels take them."""
+    if isinstance(causal, Band):
+        return {"is_causal": False,
+                "attn_mask": _band_bias(queries, keys, causal.offset, causal.window, like.dtype, like.device)}
+    return {"is_causal": causal}
+
+
+@functools.lru_cache(maxsize=16)  # a row's band parts share two or three shapes (the first chunks, the last)
+def _band_bias(queries: int, keys: int, offset: int, window: int, dtype, device) -> torch.Tensor:
+    """``[1, 1, queries, keys]`` additive mask of a band span: 0 where ``offset - window < j - i <= offset``."""
+    diagonal = torch.arange(keys, device=device)[None, :] - torch.arange(queries, device=device)[:, None]
+    visible = (diagonal <= offset) & (diagonal > offset - window)
+    return torch.zeros(1, 1, queries, keys, dtype=dtype, device=device).masked_fill_(~visible, float("-inf"))
+
+
 def _attend(query, key, value, rows: slice, q0: int, q1: int, spans, scale: float):
     """One query segment over its key spans: ``(out, lse)``, the spans' kernel calls merged by lse."""
     if rows != slice(None) or (q0, q1) != (0, query.shape[2]):
         query = query[rows, :, q0:q1]
-    pieces = [_flash(query, *_keys(key, value, rows, k0, k1), 0.0, causal, scale=scale) for k0, k1, causal in spans]
+    pieces = [_flash(query, *_keys(key, value, rows, k0, k1), 0.0, **_kind(causal, q1 - q0, k1 - k0, query),
+                     scale=scale) for k0, k1, causal in spans]
     if len(pieces) == 1:
         return pieces[0]
     lses = torch.stack([piece[1] for piece in pieces])
