@@ -313,7 +313,7 @@ def batched_decode_parts(mask: SinkFlexMask, batch_size: int) -> Parts | None:
 
     A sliding layer's step sees every row's last window (and the first ``prefix`` keys): when those keys are real in
     every row, the part follows from the lengths, without each row's span of real keys (a host sync over the whole
-    padding mask, most of such a step's time). Otherwise the rows must have the same padding for their parts to
+    padding mask, about half of such a call's time). Otherwise the rows must have the same padding for their parts to
     match. Cached on the mask (its layers share it)."""
     if ("decode parts", batch_size) not in mask.cache:
         mask.cache[("decode parts", batch_size)] = _batched_decode_parts(mask, batch_size)
