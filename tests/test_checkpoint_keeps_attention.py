@@ -64,9 +64,9 @@ def test_recompute_reuses_attention_and_gradients_do_not_change(arch, rows, monk
     plain = _loss_and_grads(model, ids, masks, {"use_reentrant": False})
     counts = _count_kernel_forwards(monkeypatch)
     kept = _loss_and_grads(model, ids, masks, {"use_reentrant": False, "context_fn": keep_attention})
-    # one full and one sliding layer, each computed once: in the forward, not again in the recompute (a causal row's
-    # sliding band is flash parts too, but not with a visible prefix, nor a prefix tree whose window bites)
-    band = rows == "causal" and not getattr(model.config, "visible_prefix_length", 0)
+    # one full and one sliding layer, each computed once: in the forward, not again in the recompute (a sliding
+    # layer's band is flash parts too, in a causal row and in a prefix tree, but not with a visible prefix)
+    band = not getattr(model.config, "visible_prefix_length", 0)
     once = {"flash parts": 2, "blockwise": 0} if band else {"flash parts": 1, "blockwise": 1}
     assert counts == once
     for got in (plain, kept):

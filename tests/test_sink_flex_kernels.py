@@ -473,16 +473,19 @@ def _tree_row(root=70, mid=40):
     return position, reach, paths
 
 
+@pytest.mark.parametrize("window", [None, 9, 40, 100], ids=lambda w: f"window-{w}")
 @pytest.mark.parametrize("with_sinks", [True, False], ids=["sinks", "no-sinks"])
-def test_prefix_tree_on_the_cpu_flash_kernel_matches_the_reference_with_every_gradient(with_sinks, monkeypatch):
-    """A packed prefix-tree row without a window (a full-attention layer of the GRPO update) runs as dense parts on
-    the CPU flash kernel, merged by lse: equal to the fp64 reference built from the sequences' paths, and so are the
-    q, k, v and sink gradients."""
+def test_prefix_tree_on_the_cpu_flash_kernel_matches_the_reference_with_every_gradient(with_sinks, window,
+                                                                                       monkeypatch):
+    """A packed prefix-tree row runs as dense parts on the CPU flash kernel, merged by lse: without a window (a
+    full-attention layer of the GRPO update) and with one (a sliding layer: band parts, windows shorter than a node,
+    reaching across nodes, and longer than a band chunk). Equal to the fp64 reference built from the sequences'
+    paths, and so are the q, k, v and sink gradients."""
     from modeling_sinkmoe.sink_flex import attention, prefix_tree_block_mask
 
     position, reach, paths = _tree_row()
     length = position.shape[0]
-    mask = prefix_tree_block_mask(position, reach, None, 0)
+    mask = prefix_tree_block_mask(position, reach, window, 0)
     parts = []
     monkeypatch.setattr(attention, "blockwise_attention", None)  # must not run
     real = attention.flash_parts
@@ -493,7 +496,7 @@ def test_prefix_tree_on_the_cpu_flash_kernel_matches_the_reference_with_every_gr
     out, _ = sink_flex_attention_forward(_Module(8, 2), q, k, v, mask, scaling=scale, s_aux=sinks)
     # root, the middle node, its two leaves, the ended episode's sibling branch, the separate document
     assert len(parts) == 1 and sum(len(spans) for *_, spans in parts[0]) > len(parts[0]) >= 5
-    visible = reference_tree_visible(length, position, paths)[None, None]
+    visible = reference_tree_visible(length, position, paths, window)[None, None]
     ref = reference_attention(q, k, v, visible, sinks, scale=scale).transpose(1, 2)
     torch.testing.assert_close(out.double(), ref, atol=1e-5, rtol=0)
     _assert_gradients_match(out, ref, [t for t in (q, k, v, sinks) if t is not None], 4, nonzero=True)
@@ -504,7 +507,8 @@ TREE_KERNEL_CHOICE = {
     "full layer, sinks": ((None, 0), True, torch.float32, "flash parts"),
     "full layer, no sinks": ((None, 0), False, torch.float32, "flash parts"),
     "window longer than every path, sinks": ((1000, 4), True, torch.float32, "flash parts"),
-    "sliding window, sinks": ((9, 0), True, torch.float32, "blockwise"),
+    "sliding window, sinks": ((9, 0), True, torch.float32, "flash parts"),
+    "sliding window, no sinks": ((9, 0), False, torch.float32, "flash parts"),
     "sliding window + visible prefix, no sinks": ((9, 4), False, torch.float32, "blockwise"),
     "full layer, sinks, bf16": ((None, 0), True, torch.bfloat16, "blockwise"),
 }

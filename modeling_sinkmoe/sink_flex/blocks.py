@@ -36,6 +36,7 @@ __all__ = [
     "structure",
     "tile_kinds",
     "mask_parts",
+    "tree_band_parts",
     "tree_parts",
     "with_sink_block",
 ]
@@ -341,9 +342,32 @@ def _batched_decode_parts(mask: SinkFlexMask, batch_size: int) -> Parts | None:
     return [(_EVERY_ROW, *parts[0][1:])]
 
 
+def tree_band_parts(reach: torch.Tensor, position: torch.Tensor, window: int) -> Parts:
+    """A prefix-tree row under a sliding window (no visible prefix) as band parts: each run of :func:`tree_parts`
+    in chunks of ``BAND_CHUNK`` queries, each chunk over the keys on its path whose positions its window reaches.
+
+    Along a path positions are consecutive (a node continues its parent), and so are they inside each span of
+    :func:`tree_parts` (adjacent ancestors merge only when one continues the other), so a span clipped to the window
+    is one :class:`Band` whose offset is the position gap from its first key to the chunk's first query."""
+    positions = position.tolist()
+    parts: Parts = []
+    for rows, q0, q1, spans in tree_parts(reach):
+        for c0 in range(q0, q1, BAND_CHUNK):
+            c1, lowest = min(c0 + BAND_CHUNK, q1), positions[c0] - window + 1
+            chunk = []
+            for k0, k1, causal in spans:
+                k1 = c1 if causal else k1  # the run's own keys: up to the chunk's last query
+                k0 = max(k0, k0 + lowest - positions[k0])
+                if k0 < k1:
+                    chunk.append((k0, k1, Band((positions[c0] - positions[k0], window))))
+            parts.append((rows, c0, c1, chunk))
+    return parts
+
+
 class PrefixTreeBlockMask(BlockMask):
     """A :func:`prefix_tree_block_mask`: a BlockMask that also carries its row's tree as dense parts
-    (:func:`tree_parts`), for kernels that run it that way; ``parts`` is None where the window or prefix bites."""
+    (:func:`tree_parts`, :func:`tree_band_parts` under a window), for kernels that run it that way; ``parts`` is None
+    where a visible prefix and a window both bite."""
 
     parts: Parts | None = None
 
@@ -363,4 +387,6 @@ def prefix_tree_block_mask(position: torch.Tensor, reach: torch.Tensor, window: 
                                               seq_lengths=(length, length))
     if window is None or length == 0 or int(position.max()) < window:  # the window never bites: path only
         mask.parts = tree_parts(reach)
+    elif not prefix:
+        mask.parts = tree_band_parts(reach, position, window)
     return mask

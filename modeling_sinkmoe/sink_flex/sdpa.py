@@ -74,24 +74,35 @@ def _kind(causal, queries: int, keys: int, like: torch.Tensor) -> dict:
     """A span's ``is_causal`` (and, for a :class:`.blocks.Band`, its ``attn_mask``) as the flash kernels take them."""
     if isinstance(causal, Band):
         return {"is_causal": False,
-                "attn_mask": _band_bias(queries, keys, causal.offset, causal.window, like.dtype, like.device)}
+                "attn_mask": _band(queries, keys, causal.offset, causal.window, like.dtype, like.device)[0]}
     return {"is_causal": causal}
 
 
-@functools.lru_cache(maxsize=16)  # a row's band parts share two or three shapes (the first chunks, the last)
-def _band_bias(queries: int, keys: int, offset: int, window: int, dtype, device) -> torch.Tensor:
-    """``[1, 1, queries, keys]`` additive mask of a band span: 0 where ``offset - window < j - i <= offset``."""
+@functools.lru_cache(maxsize=64)  # a row's band parts share a few shapes (a tree's: one per ancestor gap)
+def _band(queries: int, keys: int, offset: int, window: int, dtype, device) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """A band span's ``[1, 1, queries, keys]`` additive mask (0 where ``offset - window < j - i <= offset``) and its
+    queries that see none of these keys (None if every query sees some): the kernel gives those lse 0, not -inf."""
     diagonal = torch.arange(keys, device=device)[None, :] - torch.arange(queries, device=device)[:, None]
     visible = (diagonal <= offset) & (diagonal > offset - window)
-    return torch.zeros(1, 1, queries, keys, dtype=dtype, device=device).masked_fill_(~visible, float("-inf"))
+    bias = torch.zeros(1, 1, queries, keys, dtype=dtype, device=device).masked_fill_(~visible, float("-inf"))
+    blind = ~visible.any(-1)
+    return bias, blind if bool(blind.any()) else None
+
+
+def _piece(query, key, value, rows: slice, k0: int, k1: int, causal, scale: float):
+    out, lse = _flash(query, *_keys(key, value, rows, k0, k1), 0.0, **_kind(causal, query.shape[2], k1 - k0, query),
+                      scale=scale)
+    if isinstance(causal, Band) and (blind := _band(query.shape[2], k1 - k0, *causal, query.dtype,
+                                                     query.device)[1]) is not None:
+        lse = lse.masked_fill(blind, float("-inf"))  # its output there is 0: the merge must weigh it 0 too
+    return out, lse
 
 
 def _attend(query, key, value, rows: slice, q0: int, q1: int, spans, scale: float):
     """One query segment over its key spans: ``(out, lse)``, the spans' kernel calls merged by lse."""
     if rows != slice(None) or (q0, q1) != (0, query.shape[2]):
         query = query[rows, :, q0:q1]
-    pieces = [_flash(query, *_keys(key, value, rows, k0, k1), 0.0, **_kind(causal, q1 - q0, k1 - k0, query),
-                     scale=scale) for k0, k1, causal in spans]
+    pieces = [_piece(query, key, value, rows, k0, k1, causal, scale) for k0, k1, causal in spans]
     if len(pieces) == 1:
         return pieces[0]
     lses = torch.stack([piece[1] for piece in pieces])
