@@ -16,8 +16,8 @@ time is the floor a sink kernel is measured against: the table's ratio is sink_f
 Decode also times transformers' `sdpa` attention function (its checks and output layout around the same kernel),
 the attention function a model without sinks runs instead of sink_flex. With `--window W`, fwd+bwd of a sliding
 layer instead: sink_flex (the flash kernel on band parts) against its blockwise kernel; SDPA has no sliding path
-(a dense mask would be S x S), so its full causal time is printed beside them. Not a test: run it on an otherwise
-idle machine.
+(a dense mask would be S x S), so its full causal time is printed beside them; `--tree --window W` is the packed
+row of a sliding layer. Not a test: run it on an otherwise idle machine.
 """
 
 from __future__ import annotations
@@ -90,9 +90,11 @@ def window_point(length: int, window: int, heads: int, kv_heads: int, head_dim: 
     return _row(length, times, window=window)
 
 
-def tree_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: int, seed: int = 0) -> dict:
+def tree_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: int, seed: int = 0,
+               window: int | None = None) -> dict:
     """fwd+bwd of a prefix-tree row (a quarter-length shared prompt, two 3/4-length branches): sink_flex with and
-    without sinks (kernel choice auto), with sinks on the blockwise kernel, and SDPA over each episode alone."""
+    without sinks (kernel choice auto), with sinks on the blockwise kernel, and SDPA over each episode alone (full
+    causal: with a `window`, a sliding layer's tree, SDPA is an upper bound, not a floor)."""
 
     from modeling_sinkmoe import sink_flex
 
@@ -100,7 +102,7 @@ def tree_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: i
     total = shared + 2 * branch
     reach = torch.tensor([total] * shared + [shared + branch] * branch + [total] * branch)
     position = torch.cat([torch.arange(shared), torch.arange(shared, length), torch.arange(shared, length)])
-    mask = sink_flex.prefix_tree_block_mask(position, reach, None, 0)
+    mask = sink_flex.prefix_tree_block_mask(position, reach, window, 0)
     g = torch.Generator().manual_seed(seed)
     q, k, v = (torch.randn(1, h, total, head_dim, generator=g).requires_grad_() for h in (heads, kv_heads, kv_heads))
     sinks = torch.randn(heads, generator=g).requires_grad_()
@@ -120,7 +122,7 @@ def tree_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: i
     times = {"sdpa": _time(sdpa, repeats), "sink_flex_no_sinks": _time(lambda: ours(None), repeats),
              "sink_flex_sinks": _time(lambda: ours(sinks), repeats),
              "blockwise_sinks": _time(lambda: ours(sinks, "blockwise"), repeats)}
-    return _row(length, times, row_tokens=total)
+    return _row(length, times, row_tokens=total, window=window)
 
 
 def _row(length: int, times: dict[str, float], unit: float = 1.0, **extra) -> dict:
@@ -244,8 +246,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         parser.error("--groups needs --decode and must divide --batch")
     if args.padded and (not args.decode or args.groups):
         parser.error("--padded needs --decode and no --groups")
-    if args.window is not None and (args.window < 1 or args.decode or args.tree):
-        parser.error("--window must be >= 1 and goes without --decode and --tree")
+    if args.window is not None and (args.window < 1 or args.decode):
+        parser.error("--window must be >= 1 and goes without --decode")
     shape = f"heads {args.heads} / kv {args.kv_heads}, head_dim {args.head_dim}"
     if args.decode:
         rows = [decode_point(n, args.heads, args.kv_heads, args.head_dim, args.repeats, args.batch,
@@ -255,7 +257,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
               f"(best of {args.repeats}; mask {'built once' if args.shared_mask else 'built every call'}"
               f"{f'; {args.groups} groups sharing 3/4 of their keys' if args.groups else ''}"
               f"{'; rows left-padded by 0 to 1/2 of the keys' if args.padded else ''})")
-    elif args.window is not None:
+    elif args.window is not None and not args.tree:
         rows = [window_point(n, args.window, args.heads, args.kv_heads, args.head_dim, args.repeats)
                 for n in args.lengths]
         print(f"{shape}, window {args.window}, fp32, {torch.get_num_threads()} threads; fwd+bwd seconds (best of "
@@ -269,9 +271,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
         print(json.dumps(rows))
         return rows
     elif args.tree:
-        rows = [tree_point(n, args.heads, args.kv_heads, args.head_dim, args.repeats) for n in args.lengths]
+        rows = [tree_point(n, args.heads, args.kv_heads, args.head_dim, args.repeats, window=args.window)
+                for n in args.lengths]
         print(f"{shape}, fp32, {torch.get_num_threads()} threads; fwd+bwd seconds (best of {args.repeats}); two "
-              "episodes of each length sharing a quarter: sink_flex on the packed prefix-tree row, SDPA per episode")
+              "episodes of each length sharing a quarter: sink_flex on the packed prefix-tree row, SDPA per episode"
+              f"{f' (full causal; sink_flex with window {args.window})' if args.window else ''}")
         print("| episode tokens (row) | sdpa per episode (no sinks) | sink_flex, no sinks | sink_flex, sinks | "
               "blockwise, sinks | sinks / sdpa | blockwise / sink_flex |")
         print("|---|---:|---:|---:|---:|---:|---:|")

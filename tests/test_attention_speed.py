@@ -173,3 +173,8 @@ def test_window_mode_times_a_sliding_layer_on_both_kernels(capsys, monkeypatch):
     assert row["window"] == 16 and f"| 100 | {row['sdpa']:.3f} |" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         attention_speed.main(["--window", "16", "--decode"])
+    calls.clear()
+    ran.clear()
+    (row,) = attention_speed.main(["--tree", "--window", "16", "--lengths", "64", "--heads", "4", "--kv-heads", "2",
+                                   "--head-dim", "8", "--repeats", "1"])  # a sliding layer's packed row
+    assert row["window"] == 16 and len(ran) == 1 and [c[2] for c in calls] == ["auto", "auto", "blockwise"]

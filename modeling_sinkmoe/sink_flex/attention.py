@@ -9,14 +9,14 @@ get plain attention. The dispatcher picks one kernel per call (:func:`select_ker
   (:mod:`.sdpa`), on any device;
 * kernel choice ``auto``, CPU, fp32, any mask that is a few dense parts (:mod:`.blocks`): causal training rows,
   prefill after a cache, decode (a single query also under a sliding window and prefix), a sliding window's band
-  without a visible prefix (chunks of queries over their windows' keys), prefix-tree rows without a window that
-  bites (the packer's full-attention layers): PyTorch's CPU flash kernel once per part, merged by its lse, which
+  without a visible prefix (chunks of queries over their windows' keys), the packer's prefix-tree rows (under a
+  window without a visible prefix, as bands too): PyTorch's CPU flash kernel once per part, merged by its lse, which
   also gives the sink rescale (:mod:`.sdpa`), with or without sinks;
 * kernel choice ``auto``, CPU, fp32, a batched decode step inside :func:`.shared.shared_prefix` on a layer without a
   window: the CPU flash kernel reading each group's shared keys once for all its rows (:mod:`.sdpa`);
 * ``flex``: compiled FlexAttention (:mod:`.flex_cuda`), the default on CUDA; never run uncompiled there;
 * ``blockwise``: exact row-block / key-chunk attention in plain PyTorch (:mod:`.blockwise`), on CPU what the flash
-  kernel does not take (a band with a visible prefix, packed rows with a window, unrecognized mask functions, bf16,
+  kernel does not take (a band with a visible prefix, in rows or trees, unrecognized mask functions, bf16,
   batched decode of full layers outside a shared-prefix layout), the decode path (few queries, no grad) on CUDA;
   also what a dense 4D tensor mask runs on.
 

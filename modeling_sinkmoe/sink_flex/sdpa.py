@@ -4,7 +4,7 @@ cache, decode, a sliding window's band, prefix trees) and for batched decode ove
 merged and sink-rescaled from the kernel's own log-sum-exp.
 
 Exact, and memory linear in S. Which calls may take them is the dispatcher's decision (:mod:`.attention`); masks
-that are not dense parts (a band with a visible prefix, prefix trees with a window) never reach here.
+that are not dense parts (a band with a visible prefix, in rows or prefix trees) never reach here.
 """
 
 from __future__ import annotations
