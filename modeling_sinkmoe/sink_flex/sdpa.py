@@ -90,6 +90,7 @@ def _band(queries: int, keys: int, offset: int, window: int, dtype, device) -> t
 
 
 def _piece(query, key, value, rows: slice, k0: int, k1: int, causal, scale: float):
+    """One span's kernel call: ``(out, lse)`` of these queries over keys ``[k0, k1)``."""
     out, lse = _flash(query, *_keys(key, value, rows, k0, k1), 0.0, **_kind(causal, query.shape[2], k1 - k0, query),
                       scale=scale)
     if isinstance(causal, Band) and (blind := _band(query.shape[2], k1 - k0, *causal, query.dtype,
