@@ -40,12 +40,33 @@ def _time(fn, repeats: int) -> float:
     return best
 
 
+def _inputs(length: int, heads: int, kv_heads: int, head_dim: int, seed: int):
+    """q, k, v (one row of `length` tokens) and the sinks, all requiring grad."""
+    g = torch.Generator().manual_seed(seed)
+    q, k, v = (torch.randn(1, h, length, head_dim, generator=g).requires_grad_() for h in (heads, kv_heads, kv_heads))
+    return q, k, v, torch.randn(heads, generator=g).requires_grad_()
+
+
+def _kernel_times(q, k, v, sinks, sdpa, repeats: int, mask=None, **attention_kwargs) -> dict:
+    """fwd+bwd times of `sdpa` (the caller's SDPA baseline) and of sink_flex on `mask`: with and without sinks
+    (kernel choice auto), and with sinks on the blockwise kernel."""
+    from modeling_sinkmoe import sink_flex
+
+    def ours(s_aux, kernel="auto"):
+        layer = torch.nn.Module()
+        layer.config = SimpleNamespace(sink_flex_kernel=kernel)  # the kernel choice a model's config can carry
+        out, _ = sink_flex.sink_flex_attention_forward(layer, q, k, v, mask, s_aux=s_aux, **attention_kwargs)
+        out.square().sum().backward()
+
+    return {"sdpa": _time(sdpa, repeats), "sink_flex_no_sinks": _time(lambda: ours(None), repeats),
+            "sink_flex_sinks": _time(lambda: ours(sinks), repeats),
+            "blockwise_sinks": _time(lambda: ours(sinks, "blockwise"), repeats)}
+
+
 def point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: int, seed: int = 0) -> dict:
     from modeling_sinkmoe import sink_flex
 
-    g = torch.Generator().manual_seed(seed)
-    q, k, v = (torch.randn(1, h, length, head_dim, generator=g).requires_grad_() for h in (heads, kv_heads, kv_heads))
-    sinks = torch.randn(heads, generator=g).requires_grad_()
+    q, k, v, sinks = _inputs(length, heads, kv_heads, head_dim, seed)
     scale = head_dim**-0.5
 
     def ours(s_aux):
@@ -66,27 +87,14 @@ def window_point(length: int, window: int, heads: int, kv_heads: int, head_dim: 
     """fwd+bwd of a sliding layer's row (causal, `window` keys per query): sink_flex with and without sinks (kernel
     choice auto: the flash kernel on band parts), with sinks on the blockwise kernel, and SDPA's full causal
     attention without sinks (a window reads fewer keys, so SDPA here is an upper bound, not a floor)."""
-    from modeling_sinkmoe import sink_flex
-
-    g = torch.Generator().manual_seed(seed)
-    q, k, v = (torch.randn(1, h, length, head_dim, generator=g).requires_grad_() for h in (heads, kv_heads, kv_heads))
-    sinks = torch.randn(heads, generator=g).requires_grad_()
+    q, k, v, sinks = _inputs(length, heads, kv_heads, head_dim, seed)
     scale = head_dim**-0.5
-
-    def ours(s_aux, kernel="auto"):
-        layer = torch.nn.Module()
-        layer.config = SimpleNamespace(sink_flex_kernel=kernel)
-        out, _ = sink_flex.sink_flex_attention_forward(layer, q, k, v, None, scaling=scale, s_aux=s_aux,
-                                                       sliding_window=window)
-        out.square().sum().backward()
 
     def sdpa():
         F.scaled_dot_product_attention(q, k, v, is_causal=True, scale=scale,
                                        enable_gqa=heads != kv_heads).square().sum().backward()
 
-    times = {"sdpa": _time(sdpa, repeats), "sink_flex_no_sinks": _time(lambda: ours(None), repeats),
-             "sink_flex_sinks": _time(lambda: ours(sinks), repeats),
-             "blockwise_sinks": _time(lambda: ours(sinks, "blockwise"), repeats)}
+    times = _kernel_times(q, k, v, sinks, sdpa, repeats, scaling=scale, sliding_window=window)
     return _row(length, times, window=window)
 
 
@@ -103,25 +111,15 @@ def tree_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats: i
     reach = torch.tensor([total] * shared + [shared + branch] * branch + [total] * branch)
     position = torch.cat([torch.arange(shared), torch.arange(shared, length), torch.arange(shared, length)])
     mask = sink_flex.prefix_tree_block_mask(position, reach, window, 0)
-    g = torch.Generator().manual_seed(seed)
-    q, k, v = (torch.randn(1, h, total, head_dim, generator=g).requires_grad_() for h in (heads, kv_heads, kv_heads))
-    sinks = torch.randn(heads, generator=g).requires_grad_()
+    q, k, v, sinks = _inputs(total, heads, kv_heads, head_dim, seed)
     scale = head_dim**-0.5
-
-    def ours(s_aux, kernel="auto"):
-        layer = torch.nn.Module()
-        layer.config = SimpleNamespace(sink_flex_kernel=kernel)  # the kernel choice a model's config can carry
-        out, _ = sink_flex.sink_flex_attention_forward(layer, q, k, v, mask, scaling=scale, s_aux=s_aux)
-        out.square().sum().backward()
 
     def sdpa():
         for rows in (torch.arange(length), torch.cat([torch.arange(shared), torch.arange(shared + branch, total)])):
             F.scaled_dot_product_attention(q[:, :, rows], k[:, :, rows], v[:, :, rows], is_causal=True, scale=scale,
                                            enable_gqa=heads != kv_heads).square().sum().backward()
 
-    times = {"sdpa": _time(sdpa, repeats), "sink_flex_no_sinks": _time(lambda: ours(None), repeats),
-             "sink_flex_sinks": _time(lambda: ours(sinks), repeats),
-             "blockwise_sinks": _time(lambda: ours(sinks, "blockwise"), repeats)}
+    times = _kernel_times(q, k, v, sinks, sdpa, repeats, mask, scaling=scale)
     return _row(length, times, row_tokens=total, window=window)
 
 

@@ -71,7 +71,7 @@ def _keys(key, value, rows: slice, k0: int, k1: int):
 
 
 def _kind(causal, queries: int, keys: int, like: torch.Tensor) -> dict:
-    """A span's ``is_causal`` (and, for a :class:`.blocks.Band`, its ``attn_mask``) as the flash kernels take them."""
+    """A span's ``is_causal`` (and, for a :class:`.blocks.Band`, its ``attn_mask``) as the flash backward takes them."""
     if isinstance(causal, Band):
         return {"is_causal": False,
                 "attn_mask": _band(queries, keys, causal.offset, causal.window, like.dtype, like.device)[0]}
@@ -91,12 +91,13 @@ def _band(queries: int, keys: int, offset: int, window: int, dtype, device) -> t
 
 def _piece(query, key, value, rows: slice, k0: int, k1: int, causal, scale: float):
     """One span's kernel call: ``(out, lse)`` of these queries over keys ``[k0, k1)``."""
-    out, lse = _flash(query, *_keys(key, value, rows, k0, k1), 0.0, **_kind(causal, query.shape[2], k1 - k0, query),
-                      scale=scale)
-    if isinstance(causal, Band) and (blind := _band(query.shape[2], k1 - k0, *causal, query.dtype,
-                                                     query.device)[1]) is not None:
-        lse = lse.masked_fill(blind, float("-inf"))  # its output there is 0: the merge must weigh it 0 too
-    return out, lse
+    keys, values = _keys(key, value, rows, k0, k1)
+    if not isinstance(causal, Band):
+        return _flash(query, keys, values, 0.0, causal, scale=scale)
+    bias, blind = _band(query.shape[2], k1 - k0, causal.offset, causal.window, query.dtype, query.device)
+    out, lse = _flash(query, keys, values, 0.0, False, attn_mask=bias, scale=scale)
+    # a blind query's output is 0 but its lse 0: the merge must weigh it 0
+    return out, lse if blind is None else lse.masked_fill(blind, float("-inf"))
 
 
 def _attend(query, key, value, rows: slice, q0: int, q1: int, spans, scale: float):
