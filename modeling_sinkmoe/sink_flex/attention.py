@@ -177,7 +177,8 @@ def _plain_causal(parts, query) -> bool:
 
 def _fused(query, key, value, mask, scale: float, sinks, needs_grad: bool) -> torch.Tensor | None:
     """``[B, H, S, D]`` from a fused kernel (:mod:`.sdpa`) when the call can take one, else None."""
-    layout = None if needs_grad else current_shared_prefix()
+    # a single row shares nothing with another: it skips the layout (and its batch check)
+    layout = None if needs_grad or query.shape[0] == 1 else current_shared_prefix()
     fp32_cpu = flash_parts_supported(query, key, value, sinks)
     if layout is not None and _reads_shared_prefix(mask, query, key, layout) and fp32_cpu:
         return flash_shared_prefix(query, key, value, mask, layout, scale, sinks)
@@ -202,30 +203,32 @@ def sink_flex_attention_forward(
     **kwargs,
 ) -> tuple[torch.Tensor, None]:
     """transformers attention function. query [B, H, Sq, D], key/value [B, Hkv, Skv, D] -> ([B, Sq, H, Dv], None)."""
+    # A decode step's kernel takes ~150 us at 1K keys: each microsecond spent here shows in its ratio to SDPA, so
+    # the checks read each shape once and the kernel choice is only validated where no fused kernel ran.
     if dropout > 0:
         raise ValueError(f"sink_flex: attention dropout is not supported (got dropout={dropout}); set it to 0")
-    for unsupported in ("softcap", "position_bias"):
-        if kwargs.get(unsupported) is not None:
-            raise ValueError(f"sink_flex: {unsupported} is not supported")
-    if query.shape[-1] != key.shape[-1]:
-        raise ValueError(f"sink_flex: head_dim mismatch, query has {query.shape[-1]} and key has {key.shape[-1]}")
-    if query.shape[1] % key.shape[1] or key.shape[1] != value.shape[1] or key.shape[2] != value.shape[2]:
+    if kwargs:
+        for unsupported in ("softcap", "position_bias"):
+            if kwargs.get(unsupported) is not None:
+                raise ValueError(f"sink_flex: {unsupported} is not supported")
+    q_shape, k_shape, v_shape = query.shape, key.shape, value.shape
+    if q_shape[-1] != k_shape[-1]:
+        raise ValueError(f"sink_flex: head_dim mismatch, query has {q_shape[-1]} and key has {k_shape[-1]}")
+    if q_shape[1] % k_shape[1] or k_shape[1] != v_shape[1] or k_shape[2] != v_shape[2]:
         raise ValueError(
-            f"sink_flex: incompatible shapes query {tuple(query.shape)}, key {tuple(key.shape)}, "
-            f"value {tuple(value.shape)}"
-        )
-    if s_aux is not None and s_aux.shape != (query.shape[1],):
+            f"sink_flex: incompatible shapes query {tuple(q_shape)}, key {tuple(k_shape)}, value {tuple(v_shape)}")
+    if s_aux is not None and s_aux.shape != (q_shape[1],):
         raise ValueError(f"sink_flex: s_aux must have one sink logit per query head, got shape {tuple(s_aux.shape)}")
-    scale = query.shape[-1] ** -0.5 if scaling is None else scaling
+    scale = q_shape[-1] ** -0.5 if scaling is None else scaling
     mask = to_mask(attention_mask, module, query, key, sliding_window)
     needs_grad = torch.is_grad_enabled() and (query.requires_grad or key.requires_grad or value.requires_grad or (
         s_aux is not None and s_aux.requires_grad))
     choice = _kernel_choice(module)
-    kernel = select_kernel(choice, query, needs_grad)
-    if choice == "auto":  # a forced kernel runs as forced
+    if choice == "auto" and (query.is_cpu or query.is_cuda):  # a forced kernel runs as forced
         out = _fused(query, key, value, mask, scale, s_aux, needs_grad)
         if out is not None:
             return out.transpose(1, 2).contiguous(), None
+    kernel = select_kernel(choice, query, needs_grad)
     if kernel == "flex" and not isinstance(mask, torch.Tensor):
         out = _flex(query, key, value, mask, scale, s_aux)
     else:

@@ -19,6 +19,7 @@ from torch.nn.attention.flex_attention import BlockMask
 from .masks import SinkFlexMask, prefix_tree_mask, real_spans
 
 __all__ = [
+    "EVERY_ROW",
     "Band",
     "band_parts",
     "batched_decode_parts",
@@ -200,7 +201,7 @@ def plan_for(mask: SinkFlexMask, q_block: int, kv_block: int, kv_chunk: int) -> 
 # top-left aligned, as the kernels' is: query q0 + i sees keys up to k0 + i. A :class:`Band` in its place is a
 # sliding window's band: query q0 + i sees key k0 + j iff ``offset - window < j - i <= offset``.
 Parts = list[tuple[slice, int, int, list[tuple[int, int, "bool | Band"]]]]
-_EVERY_ROW = slice(None)
+EVERY_ROW = slice(None)  # a part over every row of the batch
 
 
 class Band(tuple):
@@ -254,7 +255,7 @@ def tree_parts(reach: torch.Tensor) -> Parts:
                 spans[-1] = (spans[-1][0], k1, False)
             else:
                 spans.append((k0, k1, False))
-        parts.append((_EVERY_ROW, start, i, [*spans, (start, i, True)]))
+        parts.append((EVERY_ROW, start, i, [*spans, (start, i, True)]))
         path.append((start, i, values[start]))
         start = i
     return parts
@@ -279,7 +280,7 @@ def _mask_parts(mask: SinkFlexMask) -> Parts | None:
     band = window is not None and q_len > 1
     if band and mask.prefix:  # prefix keys inside a chunk's band would be cut by its window
         return None
-    rows = [(_EVERY_ROW, 0, kv_len)]
+    rows = [(EVERY_ROW, 0, kv_len)]
     if mask.padding is not None:
         if (spans := real_spans(mask.padding)) is None:
             return None
@@ -305,7 +306,7 @@ def _mask_parts(mask: SinkFlexMask) -> Parts | None:
     if band and len(rows) > 1:
         per_row = [[part[1:] for part in parts if part[0] == row] for row, _, _ in rows]
         if all(row_parts == per_row[0] for row_parts in per_row):  # every row's band reads real keys only
-            return [(_EVERY_ROW, *part) for part in per_row[0]]
+            return [(EVERY_ROW, *part) for part in per_row[0]]
     return parts
 
 
@@ -331,15 +332,15 @@ def _batched_decode_parts(mask: SinkFlexMask, batch_size: int) -> Parts | None:
         seen = mask.padding is None or bool(mask.padding[:, low:].all()) and (
             prefix == 0 or bool(mask.padding[:, :prefix].all()))
         if seen:
-            return [(_EVERY_ROW, 0, 1, spans)]
+            return [(EVERY_ROW, 0, 1, spans)]
     if mask.padding is not None and not bool((mask.padding == mask.padding[:1]).all()):
         return None  # rows padded differently: each sees other keys
     parts = mask_parts(mask)
-    if parts and len(parts) == 1 and parts[0][0] == _EVERY_ROW:  # no padding: already one part
+    if parts and len(parts) == 1 and parts[0][0] == EVERY_ROW:  # no padding: already one part
         return parts
     if not parts or len(parts) != batch_size or any(part[1:] != parts[0][1:] for part in parts):
         return None
-    return [(_EVERY_ROW, *parts[0][1:])]
+    return [(EVERY_ROW, *parts[0][1:])]
 
 
 def tree_band_parts(reach: torch.Tensor, position: torch.Tensor, window: int) -> Parts:

@@ -13,15 +13,16 @@ import functools
 
 import torch
 
-from .blocks import Band, Parts
+from .blocks import EVERY_ROW, Band, Parts
 from .checkpointing import kept_or_computed
 from .masks import SinkFlexMask
 from .shared import SharedPrefix
 
 __all__ = ["FlashPartsCPU", "flash_parts", "flash_parts_supported", "flash_shared_prefix", "sdpa_causal"]
 
-_flash = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu
-_flash_backward = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward
+# the overloads themselves: a packet's Python __call__ costs more than a decode step's rescale
+_flash = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu.default
+_flash_backward = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward.default
 
 
 class FlashPartsCPU(torch.autograd.Function):
@@ -65,7 +66,7 @@ class FlashPartsCPU(torch.autograd.Function):
 
 
 def _keys(key, value, rows: slice, k0: int, k1: int):
-    if rows == slice(None) and (k0, k1) == (0, key.shape[2]):  # indexing costs more than a decode step's kernel
+    if k0 == 0 and rows == EVERY_ROW and k1 == key.shape[2]:  # indexing costs more than a decode step's kernel
         return key, value
     return key[rows, :, k0:k1], value[rows, :, k0:k1]
 
@@ -102,11 +103,11 @@ def _piece(query, key, value, rows: slice, k0: int, k1: int, causal, scale: floa
 
 def _attend(query, key, value, rows: slice, q0: int, q1: int, spans, scale: float):
     """One query segment over its key spans: ``(out, lse)``, the spans' kernel calls merged by lse."""
-    if rows != slice(None) or (q0, q1) != (0, query.shape[2]):
+    if q0 or rows != EVERY_ROW or q1 != query.shape[2]:
         query = query[rows, :, q0:q1]
+    if len(spans) == 1:
+        return _piece(query, key, value, rows, *spans[0], scale)
     pieces = [_piece(query, key, value, rows, k0, k1, causal, scale) for k0, k1, causal in spans]
-    if len(pieces) == 1:
-        return pieces[0]
     lses = torch.stack([piece[1] for piece in pieces])
     total = torch.logsumexp(lses, 0)
     weights = (lses - total).exp_().unsqueeze(-1)
@@ -115,7 +116,10 @@ def _attend(query, key, value, rows: slice, q0: int, q1: int, spans, scale: floa
 
 def _one_segment(parts: Parts, query) -> bool:
     """Every query of every row in one segment: its result is the output itself, no scatter into zeros."""
-    return len(parts) == 1 and parts[0][0] == slice(None) and parts[0][1:3] == (0, query.shape[2])
+    if len(parts) != 1:
+        return False
+    rows, q0, q1, _ = parts[0]
+    return q0 == 0 and rows == EVERY_ROW and q1 == query.shape[2]
 
 
 def _parts_forward(query, key, value, sinks, scale: float, parts: Parts):
@@ -136,9 +140,9 @@ def _parts_forward(query, key, value, sinks, scale: float, parts: Parts):
 def flash_parts_supported(query, key, value, sinks) -> bool:
     """The CPU flash kernel takes parts and sinks in fp32 outside autocast (bf16 would round each part's output and
     then the merge and the rescale); elsewhere they take the blockwise or flex kernel."""
-    tensors = (query, key, value) if sinks is None else (query, key, value, sinks)
-    return query.device.type == "cpu" and not torch.is_autocast_enabled("cpu") and all(
-        t.dtype == torch.float32 for t in tensors)
+    fp32 = torch.float32  # written out: this runs on every decode call, where a generator costs microseconds
+    return (query.is_cpu and query.dtype == fp32 and key.dtype == fp32 and value.dtype == fp32
+            and (sinks is None or sinks.dtype == fp32) and not torch.is_autocast_enabled("cpu"))
 
 
 def flash_parts(query, key, value, parts: Parts, scale: float, sinks=None) -> torch.Tensor:
