@@ -13,7 +13,7 @@ from transformers.masking_utils import create_causal_mask, create_sliding_window
 import modeling_sinkmoe  # noqa: F401  (registers sink_flex)
 from modeling_sinkmoe.sink_flex import SinkFlexMask, VisiblePrefix, blocks, blockwise, flex_cuda, sink_flex_mask
 from modeling_sinkmoe.sink_flex.blocks import block_structure
-from modeling_sinkmoe.sink_flex.masks import is_standard_mask_function, structure_mask
+from modeling_sinkmoe.sink_flex.masks import all_true, is_standard_mask_function, structure_mask
 
 
 def _grid(q_len, kv_len, b=1):
@@ -295,3 +295,11 @@ def test_prefix_tree_mask_and_blocks_follow_each_sequence(window, prefix, block)
     q, k, v = (torch.randn(1, h, length, 8, generator=torch.Generator().manual_seed(h)) for h in (4, 2, 2))
     out, _ = blockwise.blockwise_attention(q, k, v, mask, 8**-0.5)
     assert (out.double() - reference_attention(q, k, v, want[None, None])).abs().max() < 1e-5
+
+
+def test_all_true_is_torch_all_on_bool_masks():
+    g = torch.Generator().manual_seed(0)
+    padding = torch.rand(16, 300, generator=g) > 0.01
+    for mask in (padding, torch.ones(16, 300, dtype=torch.bool), padding[:, 250:], padding.T, padding[:0],
+                 torch.ones(3, 5, dtype=torch.bool).index_fill_(1, torch.tensor([4]), False)[:, 1:]):
+        assert all_true(mask) == bool(mask.all()), mask.shape

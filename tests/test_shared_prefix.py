@@ -21,11 +21,18 @@ class _Module(torch.nn.Module):
         self.config = type("Config", (), {})()
 
 
-def _batch(queries, alone=True, heads=4, kv_heads=2, seed=0):
-    """7 rows: groups {0, 2, 5} (a 40-key span) and {1, 3} (25 keys), rows 4 and 6 alone or in those groups; own keys
-    9-30 a row."""
+LAYOUTS = {  # the groups' rows and shared spans
+    "rows alone": [([0, 2, 5], 40), ([1, 3], 25)],
+    "every row in a group": [([0, 2, 5, 4], 40), ([1, 3, 6], 25)],
+    "consecutive rows": [([1, 2, 3], 40), ([4, 5], 25)],  # as CachedGenerate lays groups out: indexed by slices
+}
+
+
+def _batch(queries, layout="rows alone", heads=4, kv_heads=2, seed=0):
+    """7 rows in groups (:data:`LAYOUTS`: a 40-key and a 25-key shared span), the other rows alone; own keys 9-30 a
+    row, rows 4 and 6 padded by 11 more keys, and one hole in row 6's own keys."""
     g = torch.Generator().manual_seed(seed)
-    groups = [([0, 2, 5], 40), ([1, 3], 25)] if alone else [([0, 2, 5, 4], 40), ([1, 3, 6], 25)]
+    groups = LAYOUTS[layout]
     prefix_of = {r: n for rows, n in groups for r in rows}
     own = torch.randint(9, 31, (7,), generator=g)
     cached = torch.tensor([prefix_of.get(r, 0) for r in range(7)]) + own + 11 * torch.tensor([0, 0, 0, 0, 1, 0, 1])
@@ -45,6 +52,7 @@ def _batch(queries, alone=True, heads=4, kv_heads=2, seed=0):
             own_start[r] += n
         spans.append((torch.tensor(rows), source, pads[source], pads[source] + n))
     padding = torch.arange(kv_len)[None] >= torch.tensor(pads)[:, None]
+    padding[6, width - 2] = False  # a hole in row 6's own keys: the mask, not only own_start, hides keys
     layout = SharedPrefix(tuple(spans), own_start)
     return q, k, v, padding, layout, groups, pads
 
@@ -61,9 +69,10 @@ def _garbage_in_copies(k, v, groups, pads):
 
 @pytest.mark.parametrize("queries", [1, 3])
 @pytest.mark.parametrize("with_sinks", [True, False])
-@pytest.mark.parametrize("alone", [True, False], ids=["rows alone", "every row in a group"])
-def test_shared_prefix_decode_matches_the_reference_reading_one_copy(queries, with_sinks, alone, monkeypatch):
-    q, k, v, padding, layout, groups, pads = _batch(queries, alone)
+@pytest.mark.parametrize("groups", list(LAYOUTS))
+def test_shared_prefix_decode_matches_the_reference_reading_one_copy(queries, with_sinks, groups, monkeypatch):
+    q, k, v, padding, layout, groups, pads = _batch(queries, groups)
+    assert isinstance(layout.group_rows[0], slice) == (groups == LAYOUTS["consecutive rows"])
     sinks = torch.randn(4, generator=torch.Generator().manual_seed(1)) if with_sinks else None
     kv_len = k.shape[2]
     mask = SinkFlexMask(7, queries, kv_len, kv_len - queries, 0, None, 0, padding, None)

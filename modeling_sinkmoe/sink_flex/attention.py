@@ -40,6 +40,7 @@ from .blocks import PrefixTreeBlockMask, batched_decode_parts, mask_parts
 from .blockwise import blockwise_attention
 from .masks import (
     SinkFlexMask,
+    all_true,
     is_standard_mask_function,
     left_padded_prefix_start,
     offset_mask,
@@ -275,7 +276,8 @@ def sink_flex_mask(
     padding = None
     if attention_mask is not None:
         padding = prepare_padding_mask(attention_mask, kv_length, kv_offset)[:, kv_offset : kv_offset + kv_length]
-        padding = None if bool(padding.all()) else padding.to(torch.bool)
+        padding = padding.to(torch.bool)
+        padding = None if all_true(padding) else padding
     return SinkFlexMask(batch_size, q_length, kv_length, q_offset, kv_offset, window, prefix, padding, extra)
 
 

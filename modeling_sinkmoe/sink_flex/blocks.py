@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from torch.nn.attention.flex_attention import BlockMask
 
-from .masks import SinkFlexMask, prefix_tree_mask, real_spans
+from .masks import SinkFlexMask, all_true, prefix_tree_mask, real_spans
 
 __all__ = [
     "EVERY_ROW",
@@ -329,11 +329,11 @@ def _batched_decode_parts(mask: SinkFlexMask, batch_size: int) -> Parts | None:
         low = q_offset - window + 1
         prefix = min(mask.prefix, low)
         spans = ([(0, prefix, False)] if prefix > 0 else []) + [(low, kv_len, False)]
-        seen = mask.padding is None or bool(mask.padding[:, low:].all()) and (
-            prefix == 0 or bool(mask.padding[:, :prefix].all()))
+        seen = mask.padding is None or all_true(mask.padding[:, low:]) and (
+            prefix == 0 or all_true(mask.padding[:, :prefix]))
         if seen:
             return [(EVERY_ROW, 0, 1, spans)]
-    if mask.padding is not None and not bool((mask.padding == mask.padding[:1]).all()):
+    if mask.padding is not None and not all_true(mask.padding == mask.padding[:1]):
         return None  # rows padded differently: each sees other keys
     parts = mask_parts(mask)
     if parts and len(parts) == 1 and parts[0][0] == EVERY_ROW:  # no padding: already one part

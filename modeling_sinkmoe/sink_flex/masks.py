@@ -24,6 +24,7 @@ MaskMod = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], tor
 
 __all__ = [
     "MaskMod",
+    "all_true",
     "SinkFlexMask",
     "VisiblePrefix",
     "and_masks",
@@ -163,6 +164,13 @@ def prefix_tree_mask(position: torch.Tensor, reach: torch.Tensor, window: int | 
         return (position[q_idx] - position[kv_idx] < window) | (position[kv_idx] < prefix)
 
     return and_masks(on_path, in_window)
+
+
+def all_true(mask: torch.Tensor) -> bool:
+    """``bool(mask.all())`` for a bool tensor, one host sync: read as bytes, whose min is 0 iff some entry is False.
+    PyTorch's CPU ``all`` on bool ran at ~2.5 GB/s here (53 us for a 16 x 8K padding mask, 4.6 us this way), and
+    decode builds two such masks a step."""
+    return mask.numel() == 0 or bool(mask.view(torch.uint8).min())
 
 
 def real_key_spans(padding: torch.Tensor) -> torch.Tensor | None:

@@ -174,8 +174,8 @@ def flash_shared_prefix(query, key, value, mask: SinkFlexMask, layout: SharedPre
             out, lse = own, own_lse
         else:
             out[rows], lse[rows] = own, own_lse
-    for rows, source, k0, k1 in layout.groups:
-        n = rows.shape[0]
+    for rows, (members, source, k0, k1) in zip(layout.group_rows, layout.groups, strict=True):
+        n = members.shape[0]
         stacked = query[rows].transpose(0, 1).reshape(1, heads, n * q_len, dim)  # the group's queries as one row
         shared, shared_lse = _flash(stacked, key[source : source + 1, :, k0:k1], value[source : source + 1, :, k0:k1],
                                     0.0, False, scale=scale)
@@ -197,18 +197,17 @@ def _own_key_biases(mask: SinkFlexMask, layout: SharedPrefix, device) -> list:
     cached = mask.cache.get("shared_prefix")
     if cached is not None and cached[0] is layout:
         return cached[1]
-    keys_total = mask.kv_len
-    batch = torch.arange(mask.batch_size, device=device)[:, None, None]
-    head = torch.zeros((), dtype=torch.long, device=device)
-    queries = torch.arange(mask.q_len, device=device)[None, :, None]
+    # The mask is analytic and has no window here (:func:`.attention._reads_shared_prefix`): causal AND padding,
+    # read directly (evaluating its mask_mod over the keys took most of a decode step's mask time).
+    positions = torch.arange(mask.q_offset, mask.q_offset + mask.q_len, device=device)[:, None]
     biases = []
     for rows in layout.own_key_buckets:
         own_start = layout.own_start if rows is None else layout.own_start[rows]
         first = int(own_start.min())
-        keys = torch.arange(first, keys_total, device=device)
-        visible = torch.broadcast_to(mask.mask_mod(batch, head, queries, keys[None, None, :]),
-                                     (mask.batch_size, mask.q_len, keys.shape[0]))
-        visible = _take(visible, rows) & (keys[None, None, :] >= own_start.to(device)[:, None, None])
+        keys = torch.arange(first, mask.kv_len, device=device)
+        visible = (keys + mask.kv_offset <= positions) & (keys >= own_start.to(device)[:, None, None])
+        if mask.padding is not None:
+            visible &= _take(mask.padding[:, None, first:], rows)
         bias = torch.zeros(visible.shape[0], 1, mask.q_len, keys.shape[0], device=device)
         biases.append((rows, first, bias.masked_fill_(~visible[:, None], float("-inf"))))
     mask.cache["shared_prefix"] = layout, biases

@@ -54,6 +54,12 @@ class SharedPrefix:
         return self.own_start.shape[0]
 
     @functools.cached_property
+    def group_rows(self) -> list[slice | torch.Tensor]:
+        """Each group's rows as an index: a slice where they are consecutive (rollout groups are), so that a decode
+        step indexes them with views instead of gathers."""
+        return [_as_slice(rows) for rows, *_ in self.groups]
+
+    @functools.cached_property
     def own_key_buckets(self) -> list[torch.Tensor | None]:
         """Rows whose own keys one attention call covers: all (None) when every row is in a group, else the rows in
         groups and the rest (a row in no group would otherwise widen every row's span to its first real key)."""
@@ -64,6 +70,12 @@ class SharedPrefix:
             return [None]
         return [rows.to(self.own_start.device) for rows in (grouped.nonzero()[:, 0], (~grouped).nonzero()[:, 0])
                 if rows.numel()]
+
+
+def _as_slice(rows: torch.Tensor) -> slice | torch.Tensor:
+    first, n = int(rows[0]), rows.shape[0]
+    consecutive = bool((rows == torch.arange(first, first + n, device=rows.device)).all())
+    return slice(first, first + n) if consecutive else rows
 
 
 class shared_prefix:  # noqa: N801  (a context manager used like a function, as torch's sdpa_kernel)
