@@ -33,6 +33,19 @@ def run_main(main: Callable[[], object]) -> None:
     except AllEpisodesFailed as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(1)
+    finally:
+        end_distributed()
+
+
+def end_distributed() -> None:
+    """Destroy the default process group, if any, while the interpreter is still whole (what accelerate's
+    `end_training` does). A gloo group left to the interpreter's teardown sometimes aborts the process at exit
+    ("terminate called without an active exception", SIGABRT): its worker threads still hold tensors (PyTorch issues
+    179291 and 190489), and a finished run would exit -6 instead of 0."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
 
 
 def cache_dir() -> Path:

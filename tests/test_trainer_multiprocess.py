@@ -463,3 +463,7 @@ if __name__ == "__main__":
         learn_main(sys.argv[3], sys.argv[4], int(sys.argv[5]), int(sys.argv[6]))
     else:
         main(sys.argv[1], sys.argv[2])
+    sys.path.insert(0, str(ROOT / "recipes"))
+    from recipe_base import end_distributed
+
+    end_distributed()  # as the recipes end: else gloo's threads may abort the process at exit
