@@ -30,7 +30,7 @@ LAYOUTS = {  # the groups' rows and shared spans
 
 def _batch(queries, layout="rows alone", heads=4, kv_heads=2, seed=0):
     """7 rows in groups (:data:`LAYOUTS`: a 40-key and a 25-key shared span), the other rows alone; own keys 9-30 a
-    row, rows 4 and 6 padded by 11 more keys, and one hole in row 6's own keys."""
+    row (rows 4 and 6: 11 more), and one hole in row 6's own keys."""
     g = torch.Generator().manual_seed(seed)
     groups = LAYOUTS[layout]
     prefix_of = {r: n for rows, n in groups for r in rows}
@@ -69,10 +69,10 @@ def _garbage_in_copies(k, v, groups, pads):
 
 @pytest.mark.parametrize("queries", [1, 3])
 @pytest.mark.parametrize("with_sinks", [True, False])
-@pytest.mark.parametrize("groups", list(LAYOUTS))
-def test_shared_prefix_decode_matches_the_reference_reading_one_copy(queries, with_sinks, groups, monkeypatch):
-    q, k, v, padding, layout, groups, pads = _batch(queries, groups)
-    assert isinstance(layout.group_rows[0], slice) == (groups == LAYOUTS["consecutive rows"])
+@pytest.mark.parametrize("layout_name", list(LAYOUTS))
+def test_shared_prefix_decode_matches_the_reference_reading_one_copy(queries, with_sinks, layout_name, monkeypatch):
+    q, k, v, padding, layout, groups, pads = _batch(queries, layout_name)
+    assert isinstance(layout.group_rows[0], slice) == (layout_name == "consecutive rows")
     sinks = torch.randn(4, generator=torch.Generator().manual_seed(1)) if with_sinks else None
     kv_len = k.shape[2]
     mask = SinkFlexMask(7, queries, kv_len, kv_len - queries, 0, None, 0, padding, None)

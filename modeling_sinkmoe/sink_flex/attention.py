@@ -225,7 +225,8 @@ def sink_flex_attention_forward(
     needs_grad = torch.is_grad_enabled() and (query.requires_grad or key.requires_grad or value.requires_grad or (
         s_aux is not None and s_aux.requires_grad))
     choice = _kernel_choice(module)
-    if choice == "auto" and (query.is_cpu or query.is_cuda):  # a forced kernel runs as forced
+    # a forced kernel runs as forced; on another device select_kernel raises below
+    if choice == "auto" and (query.is_cpu or query.is_cuda):
         out = _fused(query, key, value, mask, scale, s_aux, needs_grad)
         if out is not None:
             return out.transpose(1, 2).contiguous(), None
