@@ -207,14 +207,26 @@ def decode_point(length: int, heads: int, kv_heads: int, head_dim: int, repeats:
     return _row(length, times, unit=1e3, batch=batch, shared_mask=shared_mask, groups=groups, padded=padded)
 
 
-def print_decode_table(rows: list[dict]) -> None:
-    """Decode rows, with transformers' sdpa attention function beside the kernel: what a user switches from."""
-    print("| cached tokens | sdpa (no sinks) | transformers' sdpa function | sink_flex, no sinks | sink_flex, sinks "
-          "| sinks / sdpa | sinks / transformers' sdpa |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
+def _seconds(key: str):
+    return lambda r: f"{r[key]:.3f}"
+
+
+def _ratio(key: str):
+    return lambda r: f"{r[key]:.2f}x"
+
+
+def _blockwise_ratio(r: dict) -> str:
+    return f"{r['blockwise_sinks'] / r['sink_flex_sinks']:.2f}x"
+
+
+def _print_table(title: str, columns: list, rows: list[dict]) -> None:
+    """The title line, a markdown table with a column per ``(header, cell of a row)``, then the rows as JSON."""
+    print(title)
+    print("| " + " | ".join(header for header, _ in columns) + " |")
+    print("|---|" + "---:|" * (len(columns) - 1))
     for r in rows:
-        print(f"| {r['length']} | {r['sdpa']:.3f} | {r['transformers_sdpa']:.3f} | {r['sink_flex_no_sinks']:.3f} "
-              f"| {r['sink_flex_sinks']:.3f} | {r['sinks_over_sdpa']:.2f}x | {r['sinks_over_transformers_sdpa']:.2f}x |")
+        print("| " + " | ".join(cell(r) for _, cell in columns) + " |")
+    print(json.dumps(rows))
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -247,55 +259,44 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if args.window is not None and (args.window < 1 or args.decode):
         parser.error("--window must be >= 1 and goes without --decode")
     shape = f"heads {args.heads} / kv {args.kv_heads}, head_dim {args.head_dim}"
+    threads = torch.get_num_threads()
+    ours = [("sink_flex, no sinks", _seconds("sink_flex_no_sinks")), ("sink_flex, sinks", _seconds("sink_flex_sinks"))]
     if args.decode:
         rows = [decode_point(n, args.heads, args.kv_heads, args.head_dim, args.repeats, args.batch,
                              shared_mask=args.shared_mask, groups=args.groups, padded=args.padded)
                 for n in args.lengths]
-        print(f"{shape}, batch {args.batch}, fp32, {torch.get_num_threads()} threads; one decode step, ms "
-              f"(best of {args.repeats}; mask {'built once' if args.shared_mask else 'built every call'}"
-              f"{f'; {args.groups} groups sharing 3/4 of their keys' if args.groups else ''}"
-              f"{'; rows left-padded by 0 to 1/2 of the keys' if args.padded else ''})")
-    elif args.window is not None and not args.tree:
-        rows = [window_point(n, args.window, args.heads, args.kv_heads, args.head_dim, args.repeats)
-                for n in args.lengths]
-        print(f"{shape}, window {args.window}, fp32, {torch.get_num_threads()} threads; fwd+bwd seconds (best of "
-              f"{args.repeats}); SDPA: full causal, no sinks")
-        print("| tokens | sdpa, full causal | sink_flex, no sinks | sink_flex, sinks | blockwise, sinks | "
-              "blockwise / sink_flex |")
-        print("|---|---:|---:|---:|---:|---:|")
-        for r in rows:
-            print(f"| {r['length']} | {r['sdpa']:.3f} | {r['sink_flex_no_sinks']:.3f} | {r['sink_flex_sinks']:.3f} | "
-                  f"{r['blockwise_sinks']:.3f} | {r['blockwise_sinks'] / r['sink_flex_sinks']:.2f}x |")
-        print(json.dumps(rows))
-        return rows
+        title = (f"{shape}, batch {args.batch}, fp32, {threads} threads; one decode step, ms (best of {args.repeats}; "
+                 f"mask {'built once' if args.shared_mask else 'built every call'}"
+                 f"{f'; {args.groups} groups sharing 3/4 of their keys' if args.groups else ''}"
+                 f"{'; rows left-padded by 0 to 1/2 of the keys' if args.padded else ''})")
+        # transformers' sdpa attention function beside the kernel: what a user switches from
+        columns = [("cached tokens", lambda r: str(r["length"])), ("sdpa (no sinks)", _seconds("sdpa")),
+                   ("transformers' sdpa function", _seconds("transformers_sdpa")), *ours,
+                   ("sinks / sdpa", _ratio("sinks_over_sdpa")),
+                   ("sinks / transformers' sdpa", _ratio("sinks_over_transformers_sdpa"))]
     elif args.tree:
         rows = [tree_point(n, args.heads, args.kv_heads, args.head_dim, args.repeats, window=args.window)
                 for n in args.lengths]
-        print(f"{shape}, fp32, {torch.get_num_threads()} threads; fwd+bwd seconds (best of {args.repeats}); two "
-              "episodes of each length sharing a quarter: sink_flex on the packed prefix-tree row, SDPA per episode"
-              f"{f' (full causal; sink_flex with window {args.window})' if args.window else ''}")
-        print("| episode tokens (row) | sdpa per episode (no sinks) | sink_flex, no sinks | sink_flex, sinks | "
-              "blockwise, sinks | sinks / sdpa | blockwise / sink_flex |")
-        print("|---|---:|---:|---:|---:|---:|---:|")
-        for r in rows:
-            print(f"| {r['length']} ({r['row_tokens']}) | {r['sdpa']:.3f} | {r['sink_flex_no_sinks']:.3f} | "
-                  f"{r['sink_flex_sinks']:.3f} | {r['blockwise_sinks']:.3f} | {r['sinks_over_sdpa']:.2f}x | "
-                  f"{r['blockwise_sinks'] / r['sink_flex_sinks']:.2f}x |")
-        print(json.dumps(rows))
-        return rows
+        title = (f"{shape}, fp32, {threads} threads; fwd+bwd seconds (best of {args.repeats}); two episodes of each "
+                 "length sharing a quarter: sink_flex on the packed prefix-tree row, SDPA per episode"
+                 f"{f' (full causal; sink_flex with window {args.window})' if args.window else ''}")
+        columns = [("episode tokens (row)", lambda r: f"{r['length']} ({r['row_tokens']})"),
+                   ("sdpa per episode (no sinks)", _seconds("sdpa")), *ours,
+                   ("blockwise, sinks", _seconds("blockwise_sinks")), ("sinks / sdpa", _ratio("sinks_over_sdpa")),
+                   ("blockwise / sink_flex", _blockwise_ratio)]
+    elif args.window is not None:
+        rows = [window_point(n, args.window, args.heads, args.kv_heads, args.head_dim, args.repeats)
+                for n in args.lengths]
+        title = (f"{shape}, window {args.window}, fp32, {threads} threads; fwd+bwd seconds (best of {args.repeats}); "
+                 "SDPA: full causal, no sinks")
+        columns = [("tokens", lambda r: str(r["length"])), ("sdpa, full causal", _seconds("sdpa")), *ours,
+                   ("blockwise, sinks", _seconds("blockwise_sinks")), ("blockwise / sink_flex", _blockwise_ratio)]
     else:
         rows = [point(n, args.heads, args.kv_heads, args.head_dim, args.repeats) for n in args.lengths]
-        print(f"{shape}, fp32, {torch.get_num_threads()} threads; fwd+bwd seconds (best of {args.repeats})")
-    if args.decode:
-        print_decode_table(rows)
-        print(json.dumps(rows))
-        return rows
-    print("| tokens | sdpa (no sinks) | sink_flex, no sinks | sink_flex, sinks | sinks / sdpa |")
-    print("|---|---:|---:|---:|---:|")
-    for r in rows:
-        print(f"| {r['length']} | {r['sdpa']:.3f} | {r['sink_flex_no_sinks']:.3f} | {r['sink_flex_sinks']:.3f} | "
-              f"{r['sinks_over_sdpa']:.2f}x |")
-    print(json.dumps(rows))
+        title = f"{shape}, fp32, {threads} threads; fwd+bwd seconds (best of {args.repeats})"
+        columns = [("tokens", lambda r: str(r["length"])), ("sdpa (no sinks)", _seconds("sdpa")), *ours,
+                   ("sinks / sdpa", _ratio("sinks_over_sdpa"))]
+    _print_table(title, columns, rows)
     return rows
 
 
