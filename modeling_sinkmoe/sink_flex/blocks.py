@@ -299,15 +299,21 @@ def _mask_parts(mask: SinkFlexMask) -> Parts | None:
             spans = [(start, first, False)] if first > start else []
             spans.append((first, end, True))
         else:  # one query, at position q_offset
-            low = max(start, q_offset - window + 1)
-            spans = [(start, min(mask.prefix, low), False)] if min(mask.prefix, low) > start else []
-            spans.append((low, q_offset + 1, False))
+            spans = _window_spans(start, q_offset, window, mask.prefix)
         parts.append((row, first - q_offset, end - q_offset, spans))
     if band and len(rows) > 1:
         per_row = [[part[1:] for part in parts if part[0] == row] for row, _, _ in rows]
         if all(row_parts == per_row[0] for row_parts in per_row):  # every row's band reads real keys only
             return [(EVERY_ROW, *part) for part in per_row[0]]
     return parts
+
+
+def _window_spans(start: int, q_offset: int, window: int, prefix: int) -> list[tuple[int, int, bool]]:
+    """The key spans of one query at ``q_offset`` under a window, its row's real keys from ``start`` on: the
+    visible prefix before the window, then the window."""
+    low = max(start, q_offset - window + 1)
+    spans = [(start, min(prefix, low), False)] if min(prefix, low) > start else []
+    return [*spans, (low, q_offset + 1, False)]
 
 
 def batched_decode_parts(mask: SinkFlexMask, batch_size: int) -> Parts | None:
@@ -326,12 +332,8 @@ def _batched_decode_parts(mask: SinkFlexMask, batch_size: int) -> Parts | None:
     window, kv_len, q_offset = mask.window, mask.kv_len, mask.q_offset
     one_query = mask.analytic and not mask.kv_offset and mask.q_len == 1 and q_offset + 1 == kv_len
     if one_query and window is not None and window < kv_len:
-        low = q_offset - window + 1
-        prefix = min(mask.prefix, low)
-        spans = ([(0, prefix, False)] if prefix > 0 else []) + [(low, kv_len, False)]
-        seen = mask.padding is None or all_true(mask.padding[:, low:]) and (
-            prefix == 0 or all_true(mask.padding[:, :prefix]))
-        if seen:
+        spans = _window_spans(0, q_offset, window, mask.prefix)
+        if mask.padding is None or all(all_true(mask.padding[:, k0:k1]) for k0, k1, _ in spans):
             return [(EVERY_ROW, 0, 1, spans)]
     if mask.padding is not None and not all_true(mask.padding == mask.padding[:1]):
         return None  # rows padded differently: each sees other keys
