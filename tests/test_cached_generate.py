@@ -204,6 +204,29 @@ def test_prefill_runs_are_the_cheapest_split_of_the_sorted_rows():
     assert _prefill_runs([300, 290, 20, 18, 0, 0], 64) == [(0, 2), (2, 4), (4, 6)]
 
 
+def test_a_cropped_growing_cache_writes_into_its_own_room_and_a_selected_one_keeps_its_rows():
+    """`crop` keeps the buffers, so the next update writes in place; after a batch select (which replaces the
+    tensors) a crop must not bring back the old buffers' rows. The reference is plain tensor slicing."""
+    from trainer.cached_generate import _cache
+
+    g = torch.Generator().manual_seed(0)
+    keys, values = (torch.randn(3, 2, 6, 4, generator=g) for _ in range(2))
+    cache = _cache(reserve=4)
+    cache.update(keys, values, 0)
+    buffer = cache.layers[0]._buffers[0]
+    cache.crop(-2)
+    new_k, new_v = (torch.randn(3, 2, 1, 4, generator=g) for _ in range(2))
+    k, v = cache.update(new_k, new_v, 0)
+    assert cache.layers[0]._buffers[0] is buffer  # written in place, not reallocated
+    assert torch.equal(k, torch.cat([keys[:, :, :4], new_k], 2)) and torch.equal(v, torch.cat([values[:, :, :4], new_v], 2))
+
+    cache.batch_select_indices(torch.tensor([2, 0]))
+    cache.crop(-1)
+    k, v = cache.update(new_k[:2], new_v[:2], 0)
+    assert torch.equal(k, torch.cat([keys[[2, 0], :, :4], new_k[:2]], 2))
+    assert torch.equal(v, torch.cat([values[[2, 0], :, :4], new_v[:2]], 2))
+
+
 def test_a_turn_prefills_its_rows_in_one_batched_forward(tiny_checkpoint):
     """Rows lacking different numbers of tokens line up in one forward (the shorter re-read cached tokens): greedy
     tokens still equal each prompt generated alone, and the turn's prefill is one forward over all rows."""

@@ -70,6 +70,14 @@ class _GrowingLayer(DynamicLayer):
         self._hold(keys, values, n + m)
         return self.keys, self.values
 
+    def crop(self, tokens_to_remove: int) -> None:
+        """transformers' `crop` (a negative count of tokens to drop), keeping the buffers: the next update writes
+        into the freed slots instead of reallocating (its own crop leaves a slice that the next update copies)."""
+        ours = self._buffers is not None and self.keys is self._view  # not after a batch select replaced them
+        super().crop(tokens_to_remove)
+        if ours:
+            self._hold(*self._buffers, self.get_seq_length())
+
     @classmethod
     def holding(cls, keys: torch.Tensor, values: torch.Tensor, n: int, reserve: int) -> _GrowingLayer:
         """A layer whose cache is the first `n` slots of these buffers; the rest is room to grow into."""
