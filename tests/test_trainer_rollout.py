@@ -302,6 +302,68 @@ def test_replies_parse_as_with_the_whole_episode_as_prefix(tokenizer, tmp_path, 
             "role": "assistant", **parse_response(tok, ids, prefix=prefix, tools=e.tools or None)}, (family, start)
 
 
+OBSERVATIONS = [  # first roles and contents that meet the cut after the closer differently
+    [{"role": "tool", "name": "lookup", "tool_call_id": "c1", "content": "Paris"}],
+    [{"role": "tool", "name": "lookup", "tool_call_id": "c2", "content": "\n  café — ✓ {\"a\": [1, 2]}\n\n"}],
+    [{"role": "tool", "name": "lookup", "tool_call_id": "c3", "content": ""},
+     {"role": "tool", "name": "other", "tool_call_id": "c4", "content": " two results "}],
+    [{"role": "user", "content": "Thanks!\n\n"}],
+    [{"role": "user", "content": " leading space, then a tab\t"}],
+    [{"role": "user", "content": "first"}, {"role": "user", "content": "second"}],
+]
+TOOLS = [{"type": "function", "function": {"name": n, "description": f"{n} something", "parameters": {
+    "type": "object", "properties": {"query": {"type": "string"}}, "required": ["query"]}}} for n in ("lookup", "other")]
+
+
+def whole_rendering_suffix(tok, renderer, messages, tools):
+    """The definition, rendered whole: the ids after the stub assistant's closer in `[stub user, stub, *messages]`."""
+    names = [m["name"] for m in messages if m["role"] == "tool"]
+    stub = {"role": "assistant", "content": "" if names else "stub"}
+    if names:
+        stub["tool_calls"] = [{"type": "function", "function": {"name": n, "arguments": {}}} for n in names]
+
+    def ids(chat, generation_prompt):
+        return list(tok.apply_chat_template(chat, tools=tools, chat_template=renderer.chat_template, tokenize=True,
+                                            return_dict=False, add_generation_prompt=generation_prompt))
+
+    user = {"role": "user", "content": "stub"}
+    close = max(i for i, t in enumerate(ids([user, stub], False)) if t in renderer.end_of_turn_ids)
+    full = ids([user, stub, *messages], True)
+    return full[close], full[close + 1 :]
+
+
+@pytest.mark.parametrize("family", ["qwen2_5", *sorted(TEMPLATES)])
+def test_observation_suffixes_are_the_whole_renderings_and_skip_tokenizing_the_tools(tokenizer, tmp_path, family):
+    """Each observation twice: the first time checked against the whole rendering, then tokenized after the
+    closer alone. Both times the ids are the whole rendering's (the reference above), and every family here takes
+    the shortcut."""
+    if family == "qwen2_5":  # the tiny checkpoint's own template
+        tok, renderer = tokenizer, ChatRenderer(tokenizer, [tokenizer.eos_token_id])
+    else:
+        _, tok, renderer, _ = family_episode(tokenizer, tmp_path, family)
+        renderer = ChatRenderer(tok, renderer.end_of_turn_ids)  # a fresh one: nothing checked yet
+    # Llama 3.1's template renders one tool call a turn
+    observations = [o for o in OBSERVATIONS if family != "llama3_1" or sum(m["role"] == "tool" for m in o) < 2]
+    for messages in observations * 2:
+        assert renderer.observation_ids(messages, TOOLS) == whole_rendering_suffix(tok, renderer, messages, TOOLS)
+    assert renderer._closers and all(isinstance(c, str) for c in renderer._closers.values()), renderer._closers
+
+
+def test_a_closer_that_strips_what_follows_it_gets_the_whole_rendering(tokenizer):
+    """With `rstrip` on the closer, the newline after it is part of the token in the whole text but not in the text
+    after it alone: the check fails and every observation is tokenized whole, with the right ids."""
+    import copy
+
+    from tokenizers import AddedToken
+
+    tok = copy.deepcopy(tokenizer)
+    tok.add_special_tokens({"additional_special_tokens": [AddedToken("<|im_end|>", rstrip=True, special=True)]})
+    renderer = ChatRenderer(tok, [tok.convert_tokens_to_ids("<|im_end|>")])
+    for messages in OBSERVATIONS * 2:
+        assert renderer.observation_ids(messages, TOOLS) == whole_rendering_suffix(tok, renderer, messages, TOOLS)
+    assert renderer._closers and not any(renderer._closers.values())
+
+
 def test_sampling_logprobs_line_up_with_the_tokens(tokenizer, tmp_path):
     """With vLLM the generate call returns per-token logprobs: they follow the sampled ids, 0.0 under context."""
     worker, policy = make_worker(tokenizer, DualControlEnv, ["Hi there.<|im_end|>"], tmp_path)

@@ -3,7 +3,8 @@ sampled ids into an assistant action.
 
 Sampled ids are never decoded and re-encoded into the history. An observation is rendered as the chat-template
 suffix that follows an assistant turn: render `[stub user, stub assistant]` and `[... + new messages]` and keep the
-ids after the stub's end-of-turn token (the same trick as TRL's tool loop, generalized to user and system messages).
+ids after the stub's end-of-turn token (the same trick as TRL's tool loop, generalized to user and system messages);
+only the text after that token is tokenized, where a check against the whole rendering allows it.
 This needs a prefix-preserving template; templates that are not (Qwen3 thinking, gpt-oss) are swapped for TRL's
 training template. Parsing goes through `trl.chat_template_utils.parse_response` with the tokenizer's response
 template, set by `add_response_schema` for the known families; a template with no parser, or one that drops tool
@@ -13,6 +14,7 @@ calls when rendering, is refused unless plain-text actions are asked for. Nothin
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from typing import Any
 
 from trl.chat_template_utils import (
@@ -24,6 +26,14 @@ from trl.chat_template_utils import (
 )
 
 _STUB_USER = {"role": "user", "content": "stub"}
+
+
+@dataclass
+class _Stub:
+    message: dict  # the stub assistant turn
+    ids: list[int]  # `[stub user, message]` rendered
+    close: int  # the index of its last end-of-turn token
+    text: str  # its text before that token
 
 
 class RenderError(ValueError):
@@ -50,20 +60,26 @@ class ChatRenderer:
         if not self.text_actions:
             check_tool_template(tokenizer)
         self.chat_template = None if is_chat_template_prefix_preserving(tokenizer) else get_training_chat_template(tokenizer)
-        self._stub_ids: dict[tuple, list[int]] = {}  # observation_ids' stub renderings, by tools and tool names
+        self._stubs: dict[tuple, _Stub] = {}  # observation_ids' stub renderings, by tools and tool names
+        # per stub and first observation role: the closer's token if the text after it tokenizes alone, else False
+        self._closers: dict[tuple, str | bool] = {}
+        self._end_texts = [t for t in self.tokenizer.convert_ids_to_tokens(self.end_of_turn_ids) if t]
         self._prompt_ids: dict[str, list[int]] = {}  # assistant_ids' generation prompts, by tools
 
-    def _ids(self, messages: list[dict], tools: list[dict] | None, add_generation_prompt: bool) -> list[int]:
-        ids = self.tokenizer.apply_chat_template(
+    def _render(self, messages: list[dict], tools: list[dict] | None, add_generation_prompt: bool, tokenize: bool):
+        return self.tokenizer.apply_chat_template(
             messages,
             # `or None`: some templates render tool boilerplate for tools=[]
             tools=None if self.text_actions else tools or None,
             chat_template=self.chat_template,
             add_generation_prompt=add_generation_prompt,
-            tokenize=True,
+            tokenize=tokenize,
             return_dict=False,
             **self.kwargs,
         )
+
+    def _ids(self, messages: list[dict], tools: list[dict] | None, add_generation_prompt: bool) -> list[int]:
+        ids = self._render(messages, tools, add_generation_prompt, tokenize=True)
         return list(ids["input_ids"] if isinstance(ids, dict) else ids)
 
     def prompt_ids(self, messages: list[dict], tools: list[dict] | None) -> list[int]:
@@ -77,22 +93,45 @@ class ChatRenderer:
         when the sampled turn was cut before emitting one); `suffix_ids` follow it, generation prompt included.
         """
         names = [m.get("name") or "tool" for m in messages if m.get("role") == "tool"]
-        stub = {"role": "assistant", "content": "" if names else "stub"}
-        if names:  # some templates (gpt-oss) derive a tool response's header from the preceding call
-            stub["tool_calls"] = [{"type": "function", "function": {"name": n, "arguments": {}}} for n in names]
         key = (json.dumps(tools, sort_keys=True, default=str), tuple(names))  # the stub depends on nothing else
-        if (prefix := self._stub_ids.get(key)) is None:  # rendering the tools is most of a render's time
-            prefix = self._stub_ids[key] = self._ids([_STUB_USER, stub], tools, add_generation_prompt=False)
-        full = self._ids([_STUB_USER, stub, *messages], tools, add_generation_prompt=True)
-        ends = [i for i, t in enumerate(prefix) if t in self.end_of_turn_ids]
-        if not ends:
-            raise RenderError("the chat template closes an assistant turn with none of the end-of-turn tokens")
+        stub = self._stubs.get(key) or self._stubs.setdefault(key, self._stub(names, tools))
+        full_messages = [_STUB_USER, stub.message, *messages]
+        # Tokenizing the tools' part again was most of a render's time, so the text after the closer is tokenized
+        # alone. That is checked once per stub and first role against the whole rendering's ids: the characters at
+        # the cut are the template's, so a tokenizer that merges or strips across the closer fails it for good.
+        check = (key, messages[0].get("role") if messages else None)
+        closer = self._closers.get(check)  # None: not checked yet; False: tokenize the whole rendering
+        text = None if closer is False else self._render(full_messages, tools, add_generation_prompt=True,
+                                                         tokenize=False)
+        if closer and _extends(text, stub.text, closer):
+            return self.tokenizer.convert_tokens_to_ids(closer), self._encode(text[len(stub.text) + len(closer) :])
+        full = self._ids(full_messages, tools, add_generation_prompt=True)
         # Compare up to the closer, not through it: gpt-oss closes the last assistant turn with <|return|> (what
         # the policy samples) but an earlier one with <|end|>. The sampled closer stays in the history.
-        close = ends[-1]
-        if full[:close] != prefix[:close]:
+        if full[: stub.close] != stub.ids[: stub.close]:
             raise RenderError("the chat template is not prefix-preserving for this observation")
-        return full[close], full[close + 1 :]
+        if closer is None:
+            closer = self.tokenizer.convert_ids_to_tokens(full[stub.close])
+            alone = _extends(text, stub.text, closer) and self._encode(
+                text[len(stub.text) + len(closer) :]) == full[stub.close + 1 :]
+            self._closers[check] = closer if alone else False
+        return full[stub.close], full[stub.close + 1 :]
+
+    def _encode(self, text: str) -> list[int]:
+        return list(self.tokenizer(text, add_special_tokens=False)["input_ids"])
+
+    def _stub(self, names: list[str], tools: list[dict] | None) -> _Stub:
+        """The `[stub user, stub assistant]` rendering that an observation's rendering extends."""
+        message = {"role": "assistant", "content": "" if names else "stub"}
+        if names:  # some templates (gpt-oss) derive a tool response's header from the preceding call
+            message["tool_calls"] = [{"type": "function", "function": {"name": n, "arguments": {}}} for n in names]
+        ids = self._ids([_STUB_USER, message], tools, add_generation_prompt=False)
+        ends = [i for i, t in enumerate(ids) if t in self.end_of_turn_ids]
+        if not ends:
+            raise RenderError("the chat template closes an assistant turn with none of the end-of-turn tokens")
+        text = self._render([_STUB_USER, message], tools, add_generation_prompt=False, tokenize=False)
+        cut = max(text.rfind(t) for t in self._end_texts)  # the text before the closer, if the ids agree (checked)
+        return _Stub(message, ids, ends[-1], text[: max(cut, 0)])
 
     def assistant_ids(self, message: dict, tools: list[dict] | None) -> list[int]:
         """The ids the policy would sample for assistant `message`: its rendering after the generation prompt,
@@ -151,6 +190,11 @@ def check_tool_template(tokenizer) -> None:
         "Llama 3.1/3.2, gpt-oss, GLM-4.5, ...: trl.chat_template_utils.add_response_schema) or set a response "
         "parser on its tokenizer, or pass --action_format text to run with plain-text actions and no tools"
     )
+
+
+def _extends(text: str, stub_text: str, closer: str) -> bool:
+    """Whether an observation's rendered `text` is the stub's text, then `closer`."""
+    return text.startswith(stub_text) and text.startswith(closer, len(stub_text))
 
 
 def _dict_arguments(call: dict) -> dict:
