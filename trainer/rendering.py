@@ -94,7 +94,8 @@ class ChatRenderer:
         """
         names = [m.get("name") or "tool" for m in messages if m.get("role") == "tool"]
         key = (json.dumps(tools, sort_keys=True, default=str), tuple(names))  # the stub depends on nothing else
-        stub = self._stubs.get(key) or self._stubs.setdefault(key, self._stub(names, tools))
+        if (stub := self._stubs.get(key)) is None:  # rendering the tools is most of a render's time
+            stub = self._stubs[key] = self._stub(names, tools)
         full_messages = [_STUB_USER, stub.message, *messages]
         # Tokenizing the tools' part again was most of a render's time, so the text after the closer is tokenized
         # alone. That is checked once per stub and first role against the whole rendering's ids: the characters at
@@ -130,7 +131,7 @@ class ChatRenderer:
         if not ends:
             raise RenderError("the chat template closes an assistant turn with none of the end-of-turn tokens")
         text = self._render([_STUB_USER, message], tools, add_generation_prompt=False, tokenize=False)
-        cut = max(text.rfind(t) for t in self._end_texts)  # the text before the closer, if the ids agree (checked)
+        cut = max((text.rfind(t) for t in self._end_texts), default=-1)  # where the ids' closer is, if they agree
         return _Stub(message, ids, ends[-1], text[: max(cut, 0)])
 
     def assistant_ids(self, message: dict, tools: list[dict] | None) -> list[int]:
