@@ -90,6 +90,37 @@ def test_shared_prefix_decode_matches_the_reference_reading_one_copy(queries, wi
     assert ran == ["shared"] and (plain.double() - ref).abs().max() < 1e-5
 
 
+@pytest.mark.parametrize("with_sinks", [True, False])
+def test_a_query_that_sees_none_of_its_own_keys_gets_the_shared_span_alone(with_sinks, monkeypatch):
+    """Row 2 (in a group) with every own key padded sees only its shared span; row 4 (alone) sees no key at all.
+    The kernel gives such a query lse 0 where the merge needs -inf (found by differential fuzzing)."""
+    q, k, v, padding, layout, _, _ = _batch(1)
+    padding[2, int(layout.own_start[2]):] = False
+    padding[4] = False
+    sinks = torch.randn(4, generator=torch.Generator().manual_seed(1)) if with_sinks else None
+    kv_len = k.shape[2]
+    mask = SinkFlexMask(7, 1, kv_len, kv_len - 1, 0, None, 0, padding, None)
+    ref = reference_attention(q, k, v, reference_visible(1, kv_len, kv_len - 1, 0, None, 0, padding), sinks,
+                              scale=0.3).transpose(1, 2)
+    ran, real = [], attention.flash_shared_prefix
+    monkeypatch.setattr(attention, "flash_shared_prefix", lambda *a: ran.append("shared") or real(*a))
+    with torch.no_grad(), shared_prefix(layout):
+        out, _ = sink_flex_attention_forward(_Module(4, 2), q, k, v, mask, scaling=0.3, s_aux=sinks)
+    assert ran == ["shared"] and ref[4].abs().max() == 0
+    assert (out.double() - ref).abs().max() < 1e-5
+
+
+def test_a_copy_of_shared_keys_holding_padding_is_refused_at_the_layouts_first_call():
+    """The kernel reads the source's span for every member, so a member's copy must be real keys throughout."""
+    q, k, v, padding, layout, groups, pads = _batch(1)
+    row = groups[0][0][1]
+    padding[row, pads[row] + 3] = False  # inside row 2's copy of the 40-key span
+    kv_len = k.shape[2]
+    mask = SinkFlexMask(7, 1, kv_len, kv_len - 1, 0, None, 0, padding, None)
+    with torch.no_grad(), shared_prefix(layout), pytest.raises(ValueError, match="row 2's copy .* holds padding"):
+        sink_flex_attention_forward(_Module(4, 2), q, k, v, mask)
+
+
 def test_layers_with_a_window_grad_and_forced_kernels_do_not_take_it(monkeypatch):
     q, k, v, padding, layout, _, _ = _batch(1)
     kv_len = k.shape[2]

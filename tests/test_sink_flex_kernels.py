@@ -172,6 +172,17 @@ def test_fully_masked_rows_give_zeros_and_finite_grads():
         assert all(torch.isfinite(g).all() for g in grads)
 
 
+@pytest.mark.parametrize("with_sinks", [True, False])
+def test_a_batch_with_no_real_token_still_backpropagates(with_sinks):
+    """Every key padded: zeros out, and zero gradients through the attention output alone (without sinks this took
+    the SDPA path with no rows to run, whose zeros had no autograd node; found by differential fuzzing)."""
+    q, k, v, sinks = _inputs(1, 2, 2, 20, 20)
+    mask = SinkFlexMask(1, 20, 20, 0, 0, None, 0, torch.zeros(1, 20, dtype=torch.bool), None)
+    out, _ = sink_flex_attention_forward(torch.nn.Module(), q, k, v, mask, s_aux=sinks if with_sinks else None)
+    assert (out == 0).all()
+    grads = torch.autograd.grad(out.sum(), [q, k, v])
+    assert all((g == 0).all() for g in grads)
+
 @pytest.mark.parametrize("kind", ["float", "bool"])
 def test_dense_tensor_mask_fallback(kind):
     b, h, hkv, s = 2, 4, 2, 70

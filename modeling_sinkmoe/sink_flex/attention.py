@@ -172,7 +172,8 @@ def _reads_shared_prefix(mask, query, key, layout: SharedPrefix) -> bool:
 def _plain_causal(parts, query) -> bool:
     """Each part is a row's real tokens, causally (training and prefill from the start): what SDPA's ``is_causal``
     computes, without a decode step's few queries."""
-    return query.shape[2] > DECODE_MAX_QUERIES and all(
+    # not when no row has a real token: SDPA would run nothing and the zeros would have no autograd node
+    return query.shape[2] > DECODE_MAX_QUERIES and bool(parts) and all(
         len(spans) == 1 and spans[0] == (q0, q1, True) for _, q0, q1, spans in parts)
 
 

@@ -164,12 +164,15 @@ def flash_shared_prefix(query, key, value, mask: SinkFlexMask, layout: SharedPre
     sink is the usual rescale. Exact for a mask under which every query sees its row's whole shared span (no window
     there), and for decoding only (no autograd node).
     """
+    layout.check_real(mask.padding)
     rows_total, heads, q_len, dim = query.shape
     out = query.new_empty(rows_total, heads, q_len, value.shape[-1])
     lse = query.new_empty(rows_total, heads, q_len)
-    for rows, first, bias in _own_key_biases(mask, layout, query.device):
+    for rows, first, bias, blind in _own_key_biases(mask, layout, query.device):
         own, own_lse = _flash(_take(query, rows), _take(key[:, :, first:], rows), _take(value[:, :, first:], rows),
                               0.0, False, attn_mask=bias, scale=scale)
+        if blind is not None:  # the kernel gives a query that sees none of these keys lse 0: the merge must weigh it 0
+            own, own_lse = own.masked_fill(blind[..., None], 0.0), own_lse.masked_fill(blind, float("-inf"))
         if rows is None:
             out, lse = own, own_lse
         else:
@@ -192,8 +195,9 @@ def flash_shared_prefix(query, key, value, mask: SinkFlexMask, layout: SharedPre
 
 
 def _own_key_biases(mask: SinkFlexMask, layout: SharedPrefix, device) -> list:
-    """Per bucket of rows (:attr:`.shared.SharedPrefix.own_key_buckets`): ``(rows, first key, additive mask)`` of
-    the call over their own keys. Built once per mask and layout: a model's full layers share both."""
+    """Per bucket of rows (:attr:`.shared.SharedPrefix.own_key_buckets`): ``(rows, first key, additive mask, blind)``
+    of the call over their own keys, ``blind`` the ``[rows, 1, q_len]`` queries that see none of them (None if
+    none). Built once per mask and layout: a model's full layers share both."""
     cached = mask.cache.get("shared_prefix")
     if cached is not None and cached[0] is layout:
         return cached[1]
@@ -209,7 +213,9 @@ def _own_key_biases(mask: SinkFlexMask, layout: SharedPrefix, device) -> list:
         if mask.padding is not None:
             visible &= _take(mask.padding[:, None, first:], rows)
         bias = torch.zeros(visible.shape[0], 1, mask.q_len, keys.shape[0], device=device)
-        biases.append((rows, first, bias.masked_fill_(~visible[:, None], float("-inf"))))
+        blind = ~visible.any(-1)[:, None]
+        biases.append((rows, first, bias.masked_fill_(~visible[:, None], float("-inf")),
+                       blind if bool(blind.any()) else None))
     mask.cache["shared_prefix"] = layout, biases
     return biases
 

@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import functools
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
+
+from .masks import all_true
 
 __all__ = ["SharedPrefix", "current_shared_prefix", "shared_prefix"]
 
@@ -29,11 +31,13 @@ class SharedPrefix:
     same, bit for bit, in every layer, and the key span ``[k0, k1)`` of row ``source`` (one of them) that is read for
     all. ``own_start[b]``: the first key of row ``b`` after its shared span (its first real key if it is in no group);
     row ``b``'s copy of its group's span ends there. Only full-attention layers use it: every query of a row sees its
-    whole shared span.
+    whole shared span, so every copy must be real keys (:meth:`check_real`, at the layout's first call: build one
+    layout per batch cache).
     """
 
     groups: tuple[tuple[torch.Tensor, int, int, int], ...]
     own_start: torch.Tensor  # [B] long
+    _checked: list = field(default_factory=list, init=False, repr=False, compare=False)  # see check_real
 
     def __post_init__(self):
         batch, seen = self.own_start.shape[0], set()
@@ -48,6 +52,19 @@ class SharedPrefix:
                 raise ValueError(f"SharedPrefix: own_start of the rows {members} must end their copy of keys "
                                  f"[{k0}, {k1}) (the source's at {k1})")
             seen |= set(members)
+
+    def check_real(self, padding: torch.Tensor | None) -> None:
+        """Raise unless every row's copy of its group's span is real keys in ``padding`` (``[B, keys]``, True where
+        real). Checked at the first call only: the steps of one ``generate`` share those keys, and a check of 16
+        rows x 8K keys cost 3% of a decode step."""
+        if self._checked or padding is None:
+            return
+        for rows, _, k0, k1 in self.groups:
+            for row, end in zip(rows.tolist(), self.own_start[rows].tolist(), strict=True):
+                if not all_true(padding[row, end - (k1 - k0) : end]):
+                    raise ValueError(f"SharedPrefix: row {row}'s copy of its group's shared keys [{end - (k1 - k0)}, "
+                                     f"{end}) holds padding; a group's shared keys must all be real")
+        self._checked.append(True)
 
     @property
     def batch_size(self) -> int:
