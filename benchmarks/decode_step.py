@@ -88,6 +88,10 @@ def first_rows(captured: dict, n: int) -> dict:
         for members, source, k0, k1 in layout.groups:
             kept = members[members < n]
             if kept.numel() >= 2:
+                if source >= n:  # the span is read from a kept member's own copy instead
+                    span, source = k1 - k0, int(kept[0])
+                    k1 = int(own_start[source])
+                    k0 = k1 - span
                 groups.append((kept, source, k0, k1))
             else:
                 own_start[kept] -= k1 - k0
