@@ -17,7 +17,6 @@ test: run it alone on the machine whose numbers you report.
 from __future__ import annotations
 
 import copy
-import json
 import sys
 import tempfile
 import time
@@ -159,11 +158,7 @@ def main(argv: list[str] | None = None) -> dict:
         result["fixed_ms"], result["per_row_ms"] = float(fixed), float(per_row)
     if args.compile:
         result["compiled"] = compiled(model, captured, batch, args)
-    out = Path(args.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    ru.write_atomic(out / "decode_step.json", json.dumps(result, indent=2))
-    ru.write_atomic(out / "decode_step.md", markdown(result))
-    print(markdown(result))
+    ru.write_report(args.output_dir, "decode_step", result, markdown(result))
     return result
 
 

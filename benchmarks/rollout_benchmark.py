@@ -17,7 +17,6 @@ alone on the machine whose numbers you report.
 from __future__ import annotations
 
 import copy
-import json
 import os
 import platform
 import sys
@@ -250,11 +249,7 @@ def main(argv: list[str] | None = None) -> dict:
         if script.logprob_check:
             result["logprobs"] = logprob_check(cached, model, scripts[0], script.group_size, script.reply_tokens)
     result["turns"] = f"{min(result['turns'])}-{max(result['turns'])}"
-    out = Path(script.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    ru.write_atomic(out / "rollout_benchmark.json", json.dumps(result, indent=2))
-    ru.write_atomic(out / "rollout_benchmark.md", markdown(result))
-    print(markdown(result))
+    ru.write_report(script.output_dir, "rollout_benchmark", result, markdown(result))
     return result
 
 

@@ -287,6 +287,14 @@ def write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def write_report(output_dir: str | Path, name: str, result: dict, markdown: str) -> None:
+    """A benchmark's `name.json` (its result) and `name.md` (its table) in `output_dir`; the table is printed too."""
+    out = Path(output_dir)
+    write_atomic(out / f"{name}.json", json.dumps(result, indent=2))
+    write_atomic(out / f"{name}.md", markdown)
+    print(markdown)
+
+
 def write_jsonl_atomic(path: Path, rows: list[dict]) -> None:
     write_atomic(path, "".join(json.dumps(r, default=str) + "\n" for r in rows))
 
